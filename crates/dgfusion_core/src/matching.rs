@@ -1,0 +1,1 @@
+//! TODO(owner): see the issue assigned to this module.

@@ -1,0 +1,59 @@
+"""The ``dgfusion`` command line.
+
+Each sub-command lives in the module of its pipeline stage, which exposes
+``configure_parser(parser)`` and ``run(args) -> int``; modules are imported only
+when their command runs, so ``dgfusion --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (command, module, one-line help)
+COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("make-dataset", "dgfusion.data.synthetic", "write a synthetic nuScenes-format dataset"),
+    ("create-infos", "dgfusion.data.infos", "read a nuScenes root once and write the info file"),
+    ("train", "dgfusion.engine.train", "train a detector from a named config or YAML file"),
+    ("evaluate", "dgfusion.engine.evaluate", "evaluate a checkpoint with the nuScenes devkit"),
+    ("predict", "dgfusion.engine.predict", "run a checkpoint on samples, boxes in the LiDAR frame"),
+    ("compare", "dgfusion.evaluation.compare", "print two evaluation runs side by side"),
+    ("profile", "dgfusion.tools.profile", "per-component latency of DGFusion and its baseline"),
+    ("visualize", "dgfusion.tools.visualize", "draw BEV, camera and instance-pair pictures"),
+    ("demo", "dgfusion.tools.demo", "the end-to-end demo: data, training, evaluation, report"),
+)
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dgfusion", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"dgfusion {_version()}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    wanted = _command_in(argv)
+    for name, module, help_text in COMMANDS:
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == wanted:
+            p.set_defaults(_module=module)
+            importlib.import_module(module).configure_parser(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    return int(importlib.import_module(args._module).run(args) or 0)
+
+
+def _command_in(argv: list[str] | None) -> str | None:
+    names = {name for name, _, _ in COMMANDS}
+    return next((a for a in (argv or []) if a in names), None)
+
+
+def _version() -> str:
+    from dgfusion import __version__
+
+    return __version__

@@ -1,0 +1,46 @@
+"""Configs of the data stage: voxelisation, sweeps, images, augmentation, sampling."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+@dataclass
+class VoxelConfig:
+    """Voxelisation of the LiDAR points (the Rust op runs in the data workers).
+
+    The paper: voxel ``[0.075, 0.075, 0.2]`` m in ``[-54, -54, -5, 54, 54, 3]``.
+    """
+
+    point_cloud_range: tuple[float, float, float, float, float, float] = (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0)
+    voxel_size: tuple[float, float, float] = (0.075, 0.075, 0.2)
+    max_points_per_voxel: int = 10
+    max_voxels_train: int = 120000
+    max_voxels_eval: int = 160000
+
+
+@dataclass
+class AugmentConfig:
+    """Training augmentations of the paper (applied to points, boxes and camera matrices)."""
+
+    flip_x: bool = True
+    flip_y: bool = True
+    rotation_range: tuple[float, float] = (-0.7853981633974483, 0.7853981633974483)
+    translation_std: float = 0.5
+    scale_range: tuple[float, float] = (0.9, 1.1)
+    image_resize_range: tuple[float, float] = (0.38, 0.55)
+    image_rotation_range: tuple[float, float] = (-5.4, 5.4)  # degrees
+    image_flip: bool = True
+
+
+@dataclass
+class DataConfig:
+    """What a sample holds and how the training set is drawn."""
+
+    num_sweeps: int = 10
+    image_size: tuple[int, int] = (256, 704)  # (H, W) after resize and crop
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    cbgs: bool = True
+    subset: Literal["full", "mini", "10%", "25%"] = "full"
+    num_workers: int = 4

@@ -1,0 +1,22 @@
+"""Config of the training engine."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class TrainConfig:
+    """Optimiser and schedule: AdamW (lr 1e-4, weight decay 0.01), cosine with warm-up."""
+
+    epochs: int = 20
+    batch_size: int = 2  # per process; the paper: 16 in total on 8 GPUs
+    lr: float = 1.0e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 500
+    warmup_ratio: float = 0.33  # lr factor at step 0 of the warm-up
+    min_lr_ratio: float = 1.0e-3
+    grad_clip: float = 35.0
+    amp: bool = True  # CUDA only
+    seed: int = 0
+    log_interval: int = 10

@@ -1,0 +1,1 @@
+"""DGFusion instance modules: IFG, DIPM, PGIE, IGPE and their losses."""

@@ -1,0 +1,32 @@
+"""Geometry and instance ops backed by the Rust core (``dgfusion._core``).
+
+numpy in gives numpy out; torch in gives torch out.
+"""
+
+from dgfusion.ops.geometry import (
+    boxes_iou_3d,
+    boxes_iou_bev,
+    boxes_iou_bev_aligned,
+    circle_nms,
+    dynamic_voxelize,
+    get_num_threads,
+    nms_bev,
+    set_num_threads,
+    voxelize,
+)
+from dgfusion.ops.instance import InstanceMatches, four_neighbour_scatter, match_instances
+
+__all__ = [
+    "InstanceMatches",
+    "boxes_iou_3d",
+    "boxes_iou_bev",
+    "boxes_iou_bev_aligned",
+    "circle_nms",
+    "dynamic_voxelize",
+    "four_neighbour_scatter",
+    "get_num_threads",
+    "match_instances",
+    "nms_bev",
+    "set_num_threads",
+    "voxelize",
+]
