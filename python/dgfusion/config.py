@@ -55,7 +55,7 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ValueError(f"config: unknown key {prefix}{unknown[0]!r} (known: {', '.join(sorted(names))})")
+        raise ValueError(f"config: unknown key {prefix + unknown[0]!r} (known: {', '.join(sorted(names))})")
     kwargs = {key: _convert(hints[key], value, f"{prefix}{key}") for key, value in data.items()}
     return cls(**kwargs)
 
