@@ -1,1 +1,333 @@
-//! TODO(owner): see the issue assigned to this module.
+//! Exact rotated-box overlap in the BEV plane and in 3D.
+//!
+//! The BEV footprint of a box is a rotated rectangle; the intersection of two is
+//! found by clipping one rectangle by the four edge half-planes of the other
+//! (Sutherland-Hodgman, exact for convex polygons), in `f64`. Pairs whose
+//! axis-aligned bounding rectangles do not overlap are rejected before clipping.
+//! IoU is 0 when the union is 0 (two zero-area boxes).
+
+use rayon::prelude::*;
+
+use crate::boxes::Box3d;
+use crate::threads;
+
+type Point = [f64; 2];
+
+/// A box footprint prepared for overlap tests (corners counter-clockwise).
+#[derive(Debug, Clone, Copy)]
+pub struct BevRect {
+    corners: [Point; 4],
+    /// Axis-aligned bounds `(x_min, y_min, x_max, y_max)` of the corners.
+    aabb: [f64; 4],
+    area: f64,
+}
+
+impl BevRect {
+    /// The footprint of `b`; negative sizes mean the same rectangle as their absolute values.
+    pub fn new(b: &Box3d) -> Self {
+        let (hx, hy) = ((b.dx as f64).abs() * 0.5, (b.dy as f64).abs() * 0.5);
+        let (s, c) = (b.yaw as f64).sin_cos();
+        let (cx, cy) = (b.x as f64, b.y as f64);
+        let corner = |u: f64, v: f64| [cx + u * c - v * s, cy + u * s + v * c];
+        let corners = [corner(-hx, -hy), corner(hx, -hy), corner(hx, hy), corner(-hx, hy)];
+        let mut aabb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+        for p in &corners {
+            aabb[0] = aabb[0].min(p[0]);
+            aabb[1] = aabb[1].min(p[1]);
+            aabb[2] = aabb[2].max(p[0]);
+            aabb[3] = aabb[3].max(p[1]);
+        }
+        BevRect { corners, aabb, area: 4.0 * hx * hy }
+    }
+
+    /// Footprint area in square metres.
+    pub fn area(&self) -> f64 {
+        self.area
+    }
+}
+
+/// A polygon of at most `CAP` vertices on the stack. Clipping a convex polygon
+/// by a half-plane adds at most one vertex (4 + 4 in total); the head-room only
+/// matters for rounding noise, and pushes beyond it are ignored rather than panicking.
+#[derive(Clone, Copy)]
+struct Poly {
+    n: usize,
+    v: [Point; Poly::CAP],
+}
+
+impl Poly {
+    const CAP: usize = 24;
+
+    fn empty() -> Self {
+        Poly { n: 0, v: [[0.0; 2]; Poly::CAP] }
+    }
+
+    fn push(&mut self, p: Point) {
+        if self.n < Poly::CAP {
+            self.v[self.n] = p;
+            self.n += 1;
+        }
+    }
+
+    /// Shoelace area (non-negative).
+    fn area(&self) -> f64 {
+        let mut twice = 0.0;
+        for i in 0..self.n {
+            let (p, q) = (self.v[i], self.v[(i + 1) % self.n]);
+            twice += p[0] * q[1] - q[0] * p[1];
+        }
+        (twice * 0.5).abs()
+    }
+}
+
+/// Signed distance-like value of `p` from the directed line `a -> b` (> 0 left).
+#[inline]
+fn side(a: Point, b: Point, p: Point) -> f64 {
+    (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])
+}
+
+/// Keeps the part of `poly` left of (or on) the directed line `a -> b`.
+fn clip(poly: &Poly, a: Point, b: Point, out: &mut Poly) {
+    out.n = 0;
+    if poly.n == 0 {
+        return;
+    }
+    let mut prev = poly.v[poly.n - 1];
+    let mut d_prev = side(a, b, prev);
+    for i in 0..poly.n {
+        let cur = poly.v[i];
+        let d_cur = side(a, b, cur);
+        if (d_prev >= 0.0) != (d_cur >= 0.0) {
+            // Signs differ strictly, so d_prev - d_cur != 0.
+            let t = d_prev / (d_prev - d_cur);
+            out.push([prev[0] + t * (cur[0] - prev[0]), prev[1] + t * (cur[1] - prev[1])]);
+        }
+        if d_cur >= 0.0 {
+            out.push(cur);
+        }
+        prev = cur;
+        d_prev = d_cur;
+    }
+}
+
+/// Area of the intersection of two footprints (0 when disjoint or degenerate).
+pub fn intersection_area(a: &BevRect, b: &BevRect) -> f64 {
+    let (p, q) = (&a.aabb, &b.aabb);
+    // Negated comparisons also reject NaN boxes.
+    if !(p[0] <= q[2] && q[0] <= p[2] && p[1] <= q[3] && q[1] <= p[3]) {
+        return 0.0;
+    }
+    if !(a.area > 0.0 && b.area > 0.0) {
+        return 0.0;
+    }
+    let mut poly = Poly::empty();
+    for &c in &a.corners {
+        poly.push(c);
+    }
+    let mut scratch = Poly::empty();
+    for k in 0..4 {
+        clip(&poly, b.corners[k], b.corners[(k + 1) % 4], &mut scratch);
+        std::mem::swap(&mut poly, &mut scratch);
+        if poly.n < 3 {
+            return 0.0;
+        }
+    }
+    let inter = poly.area().min(a.area).min(b.area);
+    if inter.is_finite() {
+        inter
+    } else {
+        0.0
+    }
+}
+
+/// IoU from an intersection and the two areas; 0 when the union is 0.
+#[inline]
+fn ratio(inter: f64, area_a: f64, area_b: f64) -> f32 {
+    let union = area_a + area_b - inter;
+    if union > 0.0 && inter > 0.0 {
+        (inter / union).clamp(0.0, 1.0) as f32
+    } else {
+        0.0
+    }
+}
+
+/// IoU of two prepared footprints.
+pub fn iou_rect(a: &BevRect, b: &BevRect) -> f32 {
+    ratio(intersection_area(a, b), a.area, b.area)
+}
+
+/// Rotated BEV IoU of two boxes.
+pub fn iou_bev(a: &Box3d, b: &Box3d) -> f32 {
+    iou_rect(&BevRect::new(a), &BevRect::new(b))
+}
+
+/// Overlap of the vertical extents `[z - dz/2, z + dz/2]` (0 when disjoint).
+fn height_overlap(a: &Box3d, b: &Box3d) -> f64 {
+    let (ha, hb) = ((a.dz as f64).abs() * 0.5, (b.dz as f64).abs() * 0.5);
+    let top = (a.z as f64 + ha).min(b.z as f64 + hb);
+    let bottom = (a.z as f64 - ha).max(b.z as f64 - hb);
+    (top - bottom).max(0.0)
+}
+
+/// 3D IoU from prepared footprints: BEV intersection x height overlap over the union of volumes.
+fn iou_3d_prepared(a: &Box3d, ra: &BevRect, b: &Box3d, rb: &BevRect) -> f32 {
+    let h = height_overlap(a, b);
+    if !(h > 0.0) {
+        return 0.0;
+    }
+    let inter = intersection_area(ra, rb) * h;
+    ratio(inter, ra.area * (a.dz as f64).abs(), rb.area * (b.dz as f64).abs())
+}
+
+/// 3D IoU of two boxes (z at the centre).
+pub fn iou_3d(a: &Box3d, b: &Box3d) -> f32 {
+    iou_3d_prepared(a, &BevRect::new(a), b, &BevRect::new(b))
+}
+
+/// Footprints of many boxes.
+pub fn prepare(boxes: &[Box3d]) -> Vec<BevRect> {
+    boxes.iter().map(BevRect::new).collect()
+}
+
+/// Row-major `(a.len(), b.len())` matrix of `f(i, j)`, parallel over rows.
+fn matrix(n: usize, m: usize, f: impl Fn(usize, usize) -> f32 + Sync) -> Vec<f32> {
+    let mut out = vec![0.0f32; n * m];
+    if m == 0 {
+        return out;
+    }
+    threads::install(|| {
+        out.par_chunks_mut(m).enumerate().for_each(|(i, row)| {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = f(i, j);
+            }
+        })
+    });
+    out
+}
+
+/// Rotated BEV IoU of every pair, row-major `(a.len(), b.len())`.
+pub fn iou_bev_matrix(a: &[Box3d], b: &[Box3d]) -> Vec<f32> {
+    let (ra, rb) = (prepare(a), prepare(b));
+    matrix(a.len(), b.len(), |i, j| iou_rect(&ra[i], &rb[j]))
+}
+
+/// 3D IoU of every pair, row-major `(a.len(), b.len())`.
+pub fn iou_3d_matrix(a: &[Box3d], b: &[Box3d]) -> Vec<f32> {
+    let (ra, rb) = (prepare(a), prepare(b));
+    matrix(a.len(), b.len(), |i, j| iou_3d_prepared(&a[i], &ra[i], &b[j], &rb[j]))
+}
+
+/// Rotated BEV IoU of the pairs `(a[i], b[i])`; the lengths must match.
+pub fn iou_bev_aligned(a: &[Box3d], b: &[Box3d]) -> crate::Result<Vec<f32>> {
+    if a.len() != b.len() {
+        return Err(crate::Error::invalid(
+            "boxes_b",
+            format!("expected as many boxes as boxes_a ({}), got {}", a.len(), b.len()),
+        ));
+    }
+    Ok(threads::install(|| a.par_iter().zip(b.par_iter()).map(|(p, q)| iou_bev(p, q)).collect()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn bx(x: f32, y: f32, dx: f32, dy: f32, yaw: f32) -> Box3d {
+        Box3d { x, y, z: 0.0, dx, dy, dz: 1.0, yaw }
+    }
+
+    #[test]
+    fn hand_computed_cases() {
+        // Unit squares shifted by half: intersection 0.5, union 1.5.
+        assert!((iou_bev(&bx(0.0, 0.0, 1.0, 1.0, 0.0), &bx(0.5, 0.0, 1.0, 1.0, 0.0)) - 1.0 / 3.0).abs() < 1e-6);
+        // Nested: 1x1 inside 2x2 -> 1/4.
+        assert!((iou_bev(&bx(0.0, 0.0, 1.0, 1.0, 0.3), &bx(0.0, 0.0, 2.0, 2.0, 0.0)) - 0.25).abs() < 1e-6);
+        // Square rotated 45 deg over itself: octagon of area 2(sqrt2 - 1).
+        let oct = 2.0 * (2f64.sqrt() - 1.0);
+        let want = (oct / (2.0 - oct)) as f32;
+        let got = iou_bev(&bx(0.0, 0.0, 1.0, 1.0, 0.0), &bx(0.0, 0.0, 1.0, 1.0, std::f32::consts::FRAC_PI_4));
+        assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        // Touching edges, identical, zero-area.
+        assert_eq!(iou_bev(&bx(0.0, 0.0, 1.0, 1.0, 0.0), &bx(1.0, 0.0, 1.0, 1.0, 0.0)), 0.0);
+        assert!((iou_bev(&bx(3.0, -2.0, 4.0, 1.5, 1.1), &bx(3.0, -2.0, 4.0, 1.5, 1.1)) - 1.0).abs() < 1e-6);
+        assert_eq!(iou_bev(&bx(0.0, 0.0, 0.0, 1.0, 0.0), &bx(0.0, 0.0, 0.0, 1.0, 0.0)), 0.0);
+        assert_eq!(iou_bev(&bx(0.0, 0.0, 0.0, 1.0, 0.0), &bx(0.0, 0.0, 1.0, 1.0, 0.0)), 0.0);
+        // NaN never panics and gives 0.
+        assert_eq!(iou_bev(&bx(f32::NAN, 0.0, 1.0, 1.0, 0.0), &bx(0.0, 0.0, 1.0, 1.0, 0.0)), 0.0);
+    }
+
+    #[test]
+    fn iou_3d_hand_computed() {
+        let a = Box3d { x: 0.0, y: 0.0, z: 0.0, dx: 2.0, dy: 2.0, dz: 2.0, yaw: 0.0 };
+        let b = Box3d { z: 1.0, ..a };
+        // Intersection 2*2*1 = 4, union 8 + 8 - 4 = 12.
+        assert!((iou_3d(&a, &b) - 1.0 / 3.0).abs() < 1e-6);
+        assert_eq!(iou_3d(&a, &Box3d { z: 2.0, ..a }), 0.0);
+    }
+
+    #[test]
+    fn matrix_matches_pairs_and_thread_count() {
+        let a: Vec<Box3d> = (0..37).map(|i| bx(i as f32 * 0.3, (i % 5) as f32 * 0.4, 2.0, 1.0, i as f32 * 0.7)).collect();
+        let b: Vec<Box3d> = (0..23).map(|i| bx(i as f32 * 0.5, (i % 3) as f32 * 0.2, 1.5, 3.0, i as f32 * -0.4)).collect();
+        let before = threads::get_num_threads();
+        threads::set_num_threads(1).unwrap();
+        let one = iou_bev_matrix(&a, &b);
+        threads::set_num_threads(2).unwrap();
+        let two = iou_bev_matrix(&a, &b);
+        threads::set_num_threads(before).unwrap();
+        assert_eq!(one, two);
+        for i in 0..a.len() {
+            for j in 0..b.len() {
+                assert_eq!(one[i * b.len() + j], iou_bev(&a[i], &b[j]));
+            }
+        }
+        assert!(iou_bev_matrix(&a, &[]).is_empty());
+        assert!(iou_bev_aligned(&a, &b).is_err());
+    }
+
+    fn arb_box_sized(min_size: f32) -> impl Strategy<Value = Box3d> {
+        (-5.0f32..5.0, -5.0f32..5.0, min_size..4.0, min_size..4.0, -7.0f32..7.0).prop_map(|(x, y, dx, dy, yaw)| bx(x, y, dx, dy, yaw))
+    }
+
+    fn arb_box() -> impl Strategy<Value = Box3d> {
+        arb_box_sized(0.0)
+    }
+
+    /// Moves both boxes by the same rotation `theta` about the origin and translation `(tx, ty)`.
+    fn moved(b: &Box3d, theta: f32, tx: f32, ty: f32) -> Box3d {
+        let (s, c) = (theta as f64).sin_cos();
+        let (x, y) = (b.x as f64, b.y as f64);
+        Box3d { x: (x * c - y * s + tx as f64) as f32, y: (x * s + y * c + ty as f64) as f32, yaw: b.yaw + theta, ..*b }
+    }
+
+    proptest! {
+        #[test]
+        fn iou_properties(a in arb_box(), b in arb_box()) {
+            let ab = iou_bev(&a, &b);
+            prop_assert!((0.0..=1.0).contains(&ab));
+            prop_assert!((ab - iou_bev(&b, &a)).abs() < 1e-6);
+            let (ra, rb) = (BevRect::new(&a), BevRect::new(&b));
+            let inter = intersection_area(&ra, &rb);
+            prop_assert!(inter <= ra.area().min(rb.area()) + 1e-9);
+            if ra.area() > 1e-3 {
+                prop_assert!((iou_bev(&a, &a) - 1.0).abs() < 1e-6);
+            }
+        }
+
+        #[test]
+        fn disjoint_is_zero(a in arb_box(), b in arb_box()) {
+            // Shift b beyond a's circumscribed circle plus its own.
+            let far = Box3d { x: b.x + 20.0, ..b };
+            prop_assert_eq!(iou_bev(&a, &far), 0.0);
+        }
+
+        #[test]
+        fn rigid_motion_invariance(a in arb_box_sized(0.5), b in arb_box_sized(0.5), theta in -3.2f32..3.2, tx in -20.0f32..20.0, ty in -20.0f32..20.0) {
+            let before = iou_bev(&a, &b);
+            let after = iou_bev(&moved(&a, theta, tx, ty), &moved(&b, theta, tx, ty));
+            // Moving the centres rounds them to f32 (~2e-6 m at 20 m).
+            prop_assert!((before - after).abs() < 2e-4, "{} vs {}", before, after);
+        }
+    }
+}

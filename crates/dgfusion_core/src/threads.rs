@@ -1,1 +1,123 @@
-//! TODO(owner): see the issue assigned to this module.
+//! The crate's own rayon pool.
+//!
+//! rayon's global pool can be built only once, so the kernels run in a pool of
+//! their own (entered with [`install`]) whose size [`set_num_threads`] changes at
+//! any time. Every kernel gives bit-identical output for any pool size: parallel
+//! loops only write independent items (no floating-point reductions across
+//! threads).
+//!
+//! Fork safety: torch DataLoader workers `fork()` the process, and a rayon pool's
+//! threads do not exist in the child. The pool remembers the process id it was
+//! built in; a child sees another id, leaks the parent's (dead) pool without
+//! touching it and builds a fresh one.
+
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use rayon::ThreadPool;
+
+use crate::error::{Error, Result};
+
+/// Environment variable read for the default pool size.
+pub const ENV_NUM_THREADS: &str = "DGFUSION_NUM_THREADS";
+
+struct PoolState {
+    /// Process that built `pool` (0 before the first build).
+    pid: u32,
+    /// Requested size; 0 = the default.
+    threads: usize,
+    pool: Option<Arc<ThreadPool>>,
+}
+
+static STATE: Mutex<PoolState> = Mutex::new(PoolState { pid: 0, threads: 0, pool: None });
+
+fn state() -> MutexGuard<'static, PoolState> {
+    // A panic while holding the lock cannot leave the state inconsistent.
+    STATE.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// `DGFUSION_NUM_THREADS` when set to a positive integer, else the number of CPUs.
+fn default_threads() -> usize {
+    std::env::var(ENV_NUM_THREADS)
+        .ok()
+        .and_then(|v| v.trim().parse::<usize>().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+}
+
+/// Forgets a pool built by another (parent) process: its threads are gone, so
+/// dropping it could wait on them.
+fn forget_foreign_pool(s: &mut PoolState) {
+    let pid = std::process::id();
+    if s.pid != pid {
+        if let Some(stale) = s.pool.take() {
+            std::mem::forget(stale);
+        }
+        s.pid = pid;
+    }
+}
+
+/// Sets the number of threads of the kernels' pool (`n >= 1`).
+pub fn set_num_threads(n: usize) -> Result<()> {
+    if n == 0 {
+        return Err(Error::invalid("n", "expected a number of threads >= 1, got 0"));
+    }
+    let mut s = state();
+    forget_foreign_pool(&mut s);
+    if s.threads != n {
+        s.threads = n;
+        s.pool = None; // running `install`s keep the old pool alive until they finish
+    }
+    Ok(())
+}
+
+/// The number of threads the kernels use.
+pub fn get_num_threads() -> usize {
+    let s = state();
+    if s.threads > 0 {
+        s.threads
+    } else {
+        default_threads()
+    }
+}
+
+/// The pool of this process, built on first use; `None` if the OS refuses threads.
+fn pool() -> Option<Arc<ThreadPool>> {
+    let mut s = state();
+    forget_foreign_pool(&mut s);
+    if s.pool.is_none() {
+        let n = if s.threads > 0 { s.threads } else { default_threads() };
+        s.pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .thread_name(|i| format!("dgfusion-{i}"))
+            .build()
+            .ok()
+            .map(Arc::new);
+    }
+    s.pool.clone()
+}
+
+/// Runs `f` inside the kernels' pool, so rayon iterators in `f` use it.
+///
+/// Falls back to running `f` on the calling thread (rayon then uses its global
+/// pool) only when no pool can be built.
+pub fn install<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    match pool() {
+        Some(p) => p.install(f),
+        None => f(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn set_and_get() {
+        let before = get_num_threads();
+        set_num_threads(3).unwrap();
+        assert_eq!(get_num_threads(), 3);
+        assert_eq!(install(rayon::current_num_threads), 3);
+        assert!(set_num_threads(0).is_err());
+        set_num_threads(before).unwrap();
+    }
+}
