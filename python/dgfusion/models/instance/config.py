@@ -5,16 +5,74 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from dgfusion.conventions import CLASS_NAMES
+
+# CenterPoint's six nuScenes task groups (class names as in ``conventions.CLASS_NAMES``).
+CENTERPOINT_TASKS: tuple[tuple[str, ...], ...] = (
+    ("car",),
+    ("truck", "construction_vehicle"),
+    ("bus", "trailer"),
+    ("barrier",),
+    ("motorcycle", "bicycle"),
+    ("pedestrian", "traffic_cone"),
+)
+
 
 @dataclass
 class DGFusionConfig:
-    """Every switch of the paper's ablations, with the paper's values as defaults."""
+    """Every switch of the paper's ablations, with the paper's values as defaults.
+
+    ``grouping`` is strategy (a) ``"collision"``, (b) ``"cbgs"``, (c) ``"none"``, or an
+    explicit list of 10 group ids (one per class in ``CLASS_NAMES`` order).
+    ``key_samples``: the IFG sampling strategies of Table "sampling strategy"
+    (centre only; centre + 4 vertices; centre + 4 boundary mid-points (the paper's
+    choice); centre + vertices + mid-points), concatenated in that order.
+    ``loss_weights`` are ``(lambda_1 .. lambda_4)`` for head, LiDAR proposals,
+    camera proposals, cosine loss.
+
+    The ``proposal_*`` fields are the CenterPoint proposal heads (nuScenes
+    settings: 64-channel shared conv and heads, two convs per head, Gaussian
+    overlap 0.1, min radius 2, code weights with 0.2 on velocity, regression
+    weight 0.25, at most 83 boxes per task as CenterPoint's post-NMS cap).
+    ``fuse_context_map``: the camera map that goes on to PGIE and the fuser is ``F_C``
+    (False: Algorithm 1 takes ``F_C``; ``F_C'`` serves the proposals) or ``F_C'`` (True).
+    """
 
     use_instance_match: bool = True
     use_pgie: bool = True
     use_igpe: bool = True
     gamma: float = 0.7  # proposal score threshold
     eta: float = 0.7  # EIP IoU threshold
-    grouping: Literal["collision", "cbgs", "none"] = "cbgs"  # strategies (a), (b), (c)
+    grouping: Literal["collision", "cbgs", "none"] | tuple[int, ...] = "cbgs"  # strategies (a), (b), (c)
     key_samples: Literal["center", "center_midpoints", "center_vertices", "center_vertices_midpoints"] = "center_midpoints"
     loss_weights: tuple[float, float, float, float] = (0.99, 1.0e-4, 1.0e-4, 1.0e-2)
+    fuse_context_map: bool = False
+    proposal_tasks: tuple[tuple[str, ...], ...] = CENTERPOINT_TASKS
+    proposal_channels: int = 64
+    proposal_head_convs: int = 2
+    proposals_per_task: int = 83
+    proposal_nms_kernel: int = 3
+    gaussian_overlap: float = 0.1
+    min_radius: int = 2
+    code_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+    regression_weight: float = 0.25
+
+    def __post_init__(self) -> None:
+        for name in ("gamma", "eta"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"dgfusion.{name}: expected a value in [0, 1], got {value}")
+        if isinstance(self.grouping, (tuple, list)) and len(self.grouping) != 10:
+            raise ValueError(f"dgfusion.grouping: an explicit list needs 10 group ids, got {len(self.grouping)}")
+        if len(self.code_weights) != 10:
+            raise ValueError(f"dgfusion.code_weights: expected 10 values, got {len(self.code_weights)}")
+        if any(w < 0 for w in self.loss_weights):
+            raise ValueError(f"dgfusion.loss_weights: expected non-negative weights, got {self.loss_weights}")
+        for name in ("proposal_channels", "proposal_head_convs", "proposals_per_task"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"dgfusion.{name}: expected a positive integer, got {getattr(self, name)}")
+        if self.proposal_nms_kernel < 1 or self.proposal_nms_kernel % 2 == 0:
+            raise ValueError(f"dgfusion.proposal_nms_kernel: expected an odd positive size, got {self.proposal_nms_kernel}")
+        unknown = [name for task in self.proposal_tasks for name in task if name not in CLASS_NAMES]
+        if unknown or not self.proposal_tasks:
+            raise ValueError(f"dgfusion.proposal_tasks: expected groups of {CLASS_NAMES}, got unknown {unknown}")
