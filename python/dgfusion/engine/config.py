@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass
@@ -18,5 +19,9 @@ class TrainConfig:
     min_lr_ratio: float = 1.0e-3
     grad_clip: float = 35.0
     amp: bool = True  # CUDA only
+    amp_dtype: Literal["float16", "bfloat16"] = "float16"  # float16 uses a GradScaler
     seed: int = 0
     log_interval: int = 10
+    max_steps: int | None = None  # caps the run (and the schedule) at this many optimiser steps
+    # DDP: None = True for DGFusion (its modules see no input when a batch has no EIP).
+    find_unused_parameters: bool | None = None

@@ -1,0 +1,485 @@
+"""Training: ``dgfusion train CONFIG --data-root D --work-dir W [--resume]``.
+
+:func:`fit` is the loop for any detector and dataset honouring the contracts of
+:mod:`dgfusion.structures` (``model(batch)`` -> dict of weighted losses);
+:func:`train` builds both from a config and a data root. The same code runs in one
+process and under ``torchrun`` (DDP, a :class:`ResumableSampler` per rank, rank 0
+writes checkpoints and logs).
+
+Work-dir layout::
+
+    config.yaml        the resolved config
+    log.jsonl          one JSON record per line (see :func:`fit`)
+    tensorboard/       TensorBoard scalars (train/loss, train/<loss name>, train/lr, ...)
+    epoch_<e>.pth      checkpoint after epoch e (1-based), written atomically
+    step_<s>.pth       checkpoint where a run stopped mid-epoch (max_steps / stop_at_step)
+    latest.pth         symlink to the newest checkpoint; ``--resume`` starts there
+
+Resuming is exact: model (with its buffers), optimiser, scheduler, GradScaler, the
+per-rank RNG states, epoch, step and the position inside the epoch's sample order
+are restored, so N steps straight and N/2 + resume + N/2 give the same weights
+(bit-for-bit on CPU with ``workers=0``; with data-loader workers it is exact at epoch
+boundaries, since worker seeds derive from the epoch only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from dgfusion.config import DetectorConfig, merge, save_config, to_dict
+from dgfusion.engine.config import TrainConfig
+from dgfusion.engine import checkpoint as ckpt_io
+from dgfusion.engine.distributed import (
+    DistContext,
+    all_gather_objects,
+    all_reduce_sum,
+    barrier,
+    broadcast_buffers,
+    cleanup,
+    init_distributed,
+)
+from dgfusion.engine.optim import build_optimizer, build_scheduler
+from dgfusion.structures import Batch, collate
+
+
+class NonFiniteLossError(FloatingPointError):
+    """Training stopped because a loss (or the gradient norm) was NaN or Inf."""
+
+    def __init__(self, step: int, values: dict[str, float], last_checkpoint: Path | None):
+        self.step = step
+        self.values = values
+        self.last_checkpoint = last_checkpoint
+        bad = ", ".join(f"{k}={v}" for k, v in values.items() if not math.isfinite(v))
+        where = f"last good checkpoint: {last_checkpoint}" if last_checkpoint else "no checkpoint was written"
+        super().__init__(f"non-finite loss at step {step} ({bad}); training stopped before the update, {where}")
+
+
+class ResumableSampler(DistributedSampler):
+    """``DistributedSampler`` that can start part-way through an epoch.
+
+    The order of epoch ``e`` depends only on ``(seed, e)``; ``start`` skips the first
+    samples of this rank's share, i.e. the batches a resumed run already trained on.
+    Works without a process group (``num_replicas=1, rank=0``).
+    """
+
+    def __init__(self, dataset: Dataset, num_replicas: int, rank: int, seed: int, shuffle: bool = True):
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed, drop_last=False)
+        self.start = 0
+
+    def __iter__(self) -> Iterator[int]:
+        return itertools.islice(super().__iter__(), self.start, None)
+
+    def __len__(self) -> int:
+        return self.num_samples - self.start
+
+
+@dataclass
+class TrainResult:
+    """What a run did: optimiser steps done, the next epoch, the last checkpoint, per-step mean losses."""
+
+    step: int
+    epoch: int
+    checkpoint: Path | None
+    losses: list[float] = field(default_factory=list)
+
+
+def fit(
+    model: nn.Module,
+    dataset: Dataset,
+    cfg: DetectorConfig,
+    work_dir: str | Path,
+    *,
+    resume: bool | str | Path = False,
+    ctx: DistContext | None = None,
+    workers: int = 0,
+    stop_at_step: int | None = None,
+    progress: bool = True,
+    collate_fn: Callable[[list[Any]], Batch] = collate,
+) -> TrainResult:
+    """Trains ``model`` on ``dataset`` with ``cfg.train``; returns what was done.
+
+    ``resume``: ``True`` continues from ``work_dir/latest.pth``, a path from that
+    checkpoint. ``stop_at_step`` ends the run early (with a checkpoint) without
+    changing the schedule, e.g. to fit a time slot; ``--resume`` continues it.
+    ``cfg.train.max_steps`` instead shortens the run and its schedule.
+
+    ``log.jsonl`` records: ``{"kind": "step", "step", "epoch", "lr", "loss",
+    "losses": {name: value}, "grad_norm", "samples_per_s", "time"}`` every
+    ``log_interval`` steps (means over the steps since the previous record, over all
+    ranks) and ``{"kind": "epoch", "epoch", "step", "loss", "checkpoint"}`` after each
+    epoch. ``epoch`` is 1-based in records.
+    """
+    tc = cfg.train
+    ctx = ctx or init_distributed(None)
+    work_dir = Path(work_dir)
+    device = ctx.device
+    _seed_all(tc.seed + ctx.rank)
+    model.to(device)
+    optimizer = build_optimizer(model, tc)
+
+    sampler = ResumableSampler(dataset, ctx.world_size, ctx.rank, seed=tc.seed)
+    steps_per_epoch = math.ceil(len(sampler) / tc.batch_size)
+    if steps_per_epoch == 0:
+        raise ValueError("training dataset is empty")
+    total_steps = tc.epochs * steps_per_epoch
+    if tc.max_steps is not None:
+        total_steps = min(total_steps, tc.max_steps)
+    scheduler = build_scheduler(optimizer, tc, total_steps)
+    amp = tc.amp and device.type == "cuda"
+    scaler = torch.amp.GradScaler("cuda", enabled=amp and tc.amp_dtype == "float16")
+
+    start_epoch, epoch_step, step = 0, 0, 0
+    last_ckpt: Path | None = None
+    if resume:
+        path = work_dir / ckpt_io.LATEST if resume is True else Path(resume)
+        if resume is True and not path.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint to resume from ({path} does not exist)")
+        state = ckpt_io.load_checkpoint(path)
+        ckpt_io.check_compatible(state, model, cfg.name, source=f"checkpoint {path}")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        scaler.load_state_dict(state["scaler"])
+        start_epoch, epoch_step, step = int(state["epoch"]), int(state["epoch_step"]), int(state["step"])
+        if ctx.rank < len(state["rng"]):
+            ckpt_io.restore_rng_state(state["rng"][ctx.rank])
+        if int(state.get("world_size", 1)) != ctx.world_size and ctx.is_main:
+            print(
+                f"warning: resuming a {state.get('world_size')}-process run with {ctx.world_size} processes; "
+                "the sample order after resuming differs from the original run",
+                file=sys.stderr,
+            )
+        last_ckpt = path
+
+    raw_model = model
+    if ctx.distributed:
+        find_unused = tc.find_unused_parameters if tc.find_unused_parameters is not None else cfg.dgfusion is not None
+        model = DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=find_unused
+        )
+
+    generator = torch.Generator()
+    loader = DataLoader(
+        dataset,
+        batch_size=tc.batch_size,
+        sampler=sampler,
+        num_workers=workers,
+        collate_fn=collate_fn,
+        pin_memory=device.type == "cuda",
+        generator=generator,
+        worker_init_fn=_seed_worker,
+    )
+    logger = _Logger(work_dir, enabled=ctx.is_main, purge_step=step if resume else None)
+    if ctx.is_main:
+        work_dir.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, work_dir / "config.yaml")
+
+    def save(name: str, epoch: int, in_epoch: int) -> Path:
+        rng = all_gather_objects(ckpt_io.capture_rng_state(), ctx)
+        path = work_dir / name
+        if ctx.is_main:
+            ckpt_io.assert_finite(raw_model)
+            state = {
+                "format": ckpt_io.FORMAT,
+                "config_name": cfg.name,
+                "config": to_dict(cfg),
+                "model": raw_model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "scaler": scaler.state_dict(),
+                "rng": rng,
+                "epoch": epoch,
+                "epoch_step": in_epoch,
+                "step": step,
+                "total_steps": total_steps,
+                "world_size": ctx.world_size,
+            }
+            ckpt_io.save_checkpoint(state, path)
+            ckpt_io.update_latest(work_dir, path)
+        barrier(ctx)
+        return path
+
+    params = [p for p in raw_model.parameters() if p.requires_grad]
+    history: list[float] = []
+    result: TrainResult | None = None
+    try:
+        for epoch in range(start_epoch, tc.epochs):
+            if step >= total_steps:
+                break
+            sampler.set_epoch(epoch)
+            sampler.start = epoch_step * tc.batch_size
+            generator.manual_seed(tc.seed * 100_003 + epoch)
+            model.train()
+            epoch_losses: list[float] = []
+            bar = _progress(progress and ctx.is_main, steps_per_epoch, epoch_step, f"epoch {epoch + 1}/{tc.epochs}")
+            tic = time.perf_counter()
+            for batch in loader:
+                batch = batch.to(device, non_blocking=True)
+                values, grad_norm = _train_step(model, batch, optimizer, scaler, params, tc, amp, ctx, step + 1, last_ckpt)
+                scheduler.step()
+                step += 1
+                epoch_step += 1
+                history.append(values["loss"])
+                epoch_losses.append(values["loss"])
+                toc = time.perf_counter()
+                speed = batch.batch_size * ctx.world_size / max(toc - tic, 1e-9)
+                tic = toc
+                logger.step(step, epoch + 1, optimizer.param_groups[0]["lr"], values, grad_norm, speed, tc.log_interval)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{values['loss']:.4f}", samples_s=f"{speed:.2f}")
+                if step >= total_steps or (stop_at_step is not None and step >= stop_at_step):
+                    break
+            if bar is not None:
+                bar.close()
+            logger.flush_steps()
+            if epoch_step < steps_per_epoch:  # stopped mid-epoch
+                last_ckpt = save(f"step_{step}.pth", epoch, epoch_step)
+                result = TrainResult(step, epoch, last_ckpt, history)
+                break
+            epoch_step = 0
+            last_ckpt = save(f"epoch_{epoch + 1}.pth", epoch + 1, 0)
+            logger.record(
+                {"kind": "epoch", "epoch": epoch + 1, "step": step, "loss": float(np.mean(epoch_losses)), "checkpoint": str(last_ckpt)}
+            )
+            if stop_at_step is not None and step >= stop_at_step:
+                result = TrainResult(step, epoch + 1, last_ckpt, history)
+                break
+    finally:
+        logger.close()
+    broadcast_buffers(raw_model, ctx)
+    return result or TrainResult(step, tc.epochs, last_ckpt, history)
+
+
+def _train_step(
+    model: nn.Module,
+    batch: Batch,
+    optimizer: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler,
+    params: Sequence[torch.Tensor],
+    tc: TrainConfig,
+    amp: bool,
+    ctx: DistContext,
+    step: int,
+    last_ckpt: Path | None,
+) -> tuple[dict[str, float], float]:
+    """One optimiser step; returns the rank-averaged losses (``loss`` = their sum) and the gradient norm.
+
+    The finiteness check runs on the all-reduced losses, so every rank stops together.
+    """
+    optimizer.zero_grad(set_to_none=True)
+    amp_dtype = torch.bfloat16 if tc.amp_dtype == "bfloat16" else torch.float16
+    with torch.autocast(device_type=params[0].device.type, dtype=amp_dtype, enabled=amp):
+        losses = model(batch)
+    if not isinstance(losses, dict) or not losses:
+        raise TypeError(f"model returned {type(losses).__name__} in training mode; expected a non-empty dict of losses")
+    loss = sum(losses.values())
+    stats = torch.stack([loss.detach().float()] + [v.detach().float().reshape(()) for v in losses.values()])
+    stats = all_reduce_sum(stats, ctx) / ctx.world_size
+    values = dict(zip(["loss", *losses], stats.tolist()))
+    if not all(math.isfinite(v) for v in values.values()):
+        raise NonFiniteLossError(step, values, last_ckpt)
+    scaler.scale(loss).backward()
+    scaler.unscale_(optimizer)
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
+    if not scaler.is_enabled() and not bool(torch.isfinite(grad_norm)):
+        raise NonFiniteLossError(step, {"grad_norm": float(grad_norm)}, last_ckpt)
+    scaler.step(optimizer)
+    scaler.update()
+    return values, float(grad_norm)
+
+
+class _Logger:
+    """log.jsonl + TensorBoard on rank 0; step records average the steps since the last one."""
+
+    def __init__(self, work_dir: Path, enabled: bool, purge_step: int | None):
+        self.enabled = enabled
+        self.pending: list[dict[str, Any]] = []
+        self.start = time.time()
+        if not enabled:
+            return
+        from torch.utils.tensorboard import SummaryWriter
+
+        work_dir.mkdir(parents=True, exist_ok=True)
+        self.file = open(work_dir / "log.jsonl", "a")
+        self.writer = SummaryWriter(str(work_dir / "tensorboard"), purge_step=purge_step)
+
+    def step(self, step: int, epoch: int, lr: float, values: dict[str, float], grad_norm: float, speed: float, every: int) -> None:
+        if not self.enabled:
+            return
+        self.pending.append({"step": step, "epoch": epoch, "lr": lr, "values": values, "grad_norm": grad_norm, "speed": speed})
+        if len(self.pending) >= max(every, 1):
+            self.flush_steps()
+
+    def flush_steps(self) -> None:
+        if not self.enabled or not self.pending:
+            return
+        last = self.pending[-1]
+        mean = lambda key: float(np.mean([p[key] for p in self.pending]))  # noqa: E731
+        names = [k for k in last["values"] if k != "loss"]
+        rec = {
+            "kind": "step",
+            "step": last["step"],
+            "epoch": last["epoch"],
+            "lr": last["lr"],
+            "loss": float(np.mean([p["values"]["loss"] for p in self.pending])),
+            "losses": {k: float(np.mean([p["values"][k] for p in self.pending])) for k in names},
+            "grad_norm": mean("grad_norm"),
+            "samples_per_s": mean("speed"),
+            "time": time.time() - self.start,
+        }
+        self.pending = []
+        self.record(rec)
+        s = rec["step"]
+        self.writer.add_scalar("train/loss", rec["loss"], s)
+        for k, v in rec["losses"].items():
+            self.writer.add_scalar(f"train/{k}", v, s)
+        self.writer.add_scalar("train/lr", rec["lr"], s)
+        self.writer.add_scalar("train/grad_norm", rec["grad_norm"], s)
+        self.writer.add_scalar("train/samples_per_s", rec["samples_per_s"], s)
+
+    def record(self, rec: dict[str, Any]) -> None:
+        if self.enabled:
+            self.file.write(json.dumps(rec) + "\n")
+            self.file.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.flush_steps()
+            self.file.close()
+            self.writer.close()
+
+
+def _progress(enabled: bool, total: int, initial: int, desc: str):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, mininterval=1.0, file=sys.stderr)
+
+
+def _seed_all(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _seed_worker(worker_id: int) -> None:
+    """Data-loader workers: numpy and ``random`` follow the worker's torch seed (itself from the epoch)."""
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+# --------------------------------------------------------------------------- building and CLI
+
+
+def train(
+    cfg: DetectorConfig,
+    data_root: str | Path,
+    work_dir: str | Path,
+    infos: str | Path | None = None,
+    resume: bool | str | Path = False,
+    *,
+    epochs: int | None = None,
+    max_steps: int | None = None,
+    batch_size: int | None = None,
+    device: str | None = None,
+    workers: int | None = None,
+    stop_at_step: int | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Builds the detector of ``cfg`` and its training set from ``data_root``, and runs :func:`fit`.
+
+    Overrides (``epochs``, ``max_steps``, ``batch_size``) replace the ``cfg.train``
+    values; ``workers`` replaces ``cfg.data.num_workers``.
+    """
+    from dgfusion.engine.data import build_dataset
+    from dgfusion.models import build_detector
+
+    cfg = apply_overrides(cfg, epochs=epochs, max_steps=max_steps, batch_size=batch_size, workers=workers)
+    ctx = init_distributed(device)
+    try:
+        dataset = build_dataset(cfg, data_root, infos, split="train", training=True, work_dir=Path(work_dir))
+        _seed_all(cfg.train.seed)  # identical initial weights on every rank
+        model = build_detector(cfg)
+        return fit(
+            model, dataset, cfg, work_dir, resume=resume, ctx=ctx, workers=cfg.data.num_workers,
+            stop_at_step=stop_at_step, progress=progress,
+        )
+    finally:
+        cleanup(ctx)
+
+
+def apply_overrides(
+    cfg: DetectorConfig,
+    *,
+    epochs: int | None = None,
+    max_steps: int | None = None,
+    batch_size: int | None = None,
+    workers: int | None = None,
+) -> DetectorConfig:
+    """``cfg`` with the command-line overrides applied (checked like the config itself)."""
+    train_over = {k: v for k, v in (("epochs", epochs), ("max_steps", max_steps), ("batch_size", batch_size)) if v is not None}
+    over: dict[str, Any] = {"train": train_over} if train_over else {}
+    if workers is not None:
+        over["data"] = {"num_workers": workers}
+    return merge(cfg, over) if over else cfg
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", help="a named config (bevfusion_small, ...) or a YAML file")
+    parser.add_argument("--data-root", required=True, help="nuScenes-format data root")
+    parser.add_argument("--infos", help="info file of the training split (default: found in or created from the data root)")
+    parser.add_argument("--work-dir", required=True, help="folder for checkpoints, logs and TensorBoard events")
+    parser.add_argument(
+        "--resume", nargs="?", const=True, default=False, metavar="CHECKPOINT",
+        help="continue from WORK_DIR/latest.pth (or the given checkpoint)",
+    )
+    parser.add_argument("--epochs", type=int, help="override train.epochs")
+    parser.add_argument("--max-steps", type=int, help="override train.max_steps (shortens the run and its schedule)")
+    parser.add_argument("--stop-at-step", type=int, help="stop with a checkpoint after this step, schedule unchanged")
+    parser.add_argument("--batch-size", type=int, help="override train.batch_size (per process)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
+    parser.add_argument("--workers", type=int, help="data-loader workers (override data.num_workers)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dgfusion.config import load_config
+
+    def go() -> int:
+        cfg = load_config(args.config)
+        result = train(
+            cfg, args.data_root, args.work_dir, infos=args.infos, resume=args.resume,
+            epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, device=args.device,
+            workers=args.workers, stop_at_step=args.stop_at_step, progress=not args.no_progress,
+        )
+        print(f"trained {result.step} steps; checkpoint: {result.checkpoint}")
+        return 0
+
+    return run_cleanly("train", go)
+
+
+def run_cleanly(command: str, body: Callable[[], int]) -> int:
+    """Runs a command body; a user error (bad config, missing file, non-finite loss) is one line and exit 2."""
+    try:
+        return body()
+    except (ValueError, FileNotFoundError, FloatingPointError) as exc:
+        print(f"dgfusion {command}: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,156 @@
+"""The training loop on a toy detector: exact resume, checkpoints, logs, non-finite losses, schedule."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import pytest
+import torch
+
+from dgfusion.config import DetectorConfig
+from dgfusion.engine import checkpoint as ckpt_io
+from dgfusion.engine.optim import build_scheduler, lr_factor
+from dgfusion.engine.train import NonFiniteLossError, fit
+from engine_toys import ToyDataset, ToyDetector, toy_config
+
+torch.set_num_threads(1)
+
+
+def _run(work_dir, **kw):
+    torch.manual_seed(0)
+    model = ToyDetector()
+    result = fit(model, ToyDataset(8), toy_config(), work_dir, progress=False, **kw)
+    return model, result
+
+
+def _state_equal(a: dict, b: dict) -> list[str]:
+    return [k for k in a if not torch.equal(a[k], b[k])]
+
+
+def test_resume_is_exact_mid_epoch_and_at_epoch_boundary(tmp_path):
+    # 8 samples, batch 2 -> 4 steps per epoch, 2 epochs.
+    straight, full = _run(tmp_path / "a")
+    assert full.step == 8
+    # Interrupt mid-epoch (3), at the epoch boundary (4), mid-epoch of epoch 2 (6), then finish.
+    parts = []
+    for stop in (3, 4, 6, None):
+        model, result = _run(tmp_path / "b", resume=bool(parts), stop_at_step=stop)
+        parts.append(result)
+    assert [p.step for p in parts] == [3, 4, 6, 8]
+    assert _state_equal(straight.state_dict(), model.state_dict()) == []
+    assert float(model.historical_max) > 0  # the buffer was trained and restored, not left at 0
+    assert sum((p.losses for p in parts), []) == full.losses  # every step saw the same batch and RNG
+    a = ckpt_io.load_checkpoint(tmp_path / "a" / "epoch_2.pth")
+    b = ckpt_io.load_checkpoint(tmp_path / "b" / "epoch_2.pth")
+    for key in ("step", "epoch", "epoch_step"):
+        assert a[key] == b[key]
+    exp_a, exp_b = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert all(torch.equal(exp_a[i]["exp_avg_sq"], exp_b[i]["exp_avg_sq"]) for i in exp_a)
+    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"] == 8
+
+
+def test_checkpoints_latest_pointer_and_logs(tmp_path):
+    _, result = _run(tmp_path, stop_at_step=3)
+    assert result.checkpoint == tmp_path / "step_3.pth"
+    assert os.path.realpath(tmp_path / "latest.pth") == str((tmp_path / "step_3.pth").resolve())
+    _run(tmp_path, resume=True)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert {"epoch_1.pth", "epoch_2.pth", "step_3.pth", "latest.pth", "config.yaml", "log.jsonl", "tensorboard"} == set(names)
+    assert os.path.realpath(tmp_path / "latest.pth") == str((tmp_path / "epoch_2.pth").resolve())
+    records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in records if r["kind"] == "step"]
+    assert steps == list(range(1, 9))  # log_interval 1, resumed run appends
+    assert [r["epoch"] for r in records if r["kind"] == "epoch"] == [1, 2]
+    rec = records[0]
+    assert set(rec["losses"]) == {"loss_l1", "loss_aux"}
+    assert rec["loss"] == pytest.approx(rec["losses"]["loss_l1"] + rec["losses"]["loss_aux"], rel=1e-6)
+    assert any(p.name.startswith("events.out.tfevents") for p in (tmp_path / "tensorboard").iterdir())
+    ckpt = ckpt_io.load_checkpoint(tmp_path / "latest.pth")
+    assert ckpt["config_name"] == "toy" and ckpt["epoch"] == 2 and ckpt["epoch_step"] == 0
+
+
+def test_non_finite_loss_stops_without_writing_nan_weights(tmp_path):
+    torch.manual_seed(0)
+    model = ToyDetector(nan_at_call=6)  # step 6, in epoch 2
+    with pytest.raises(NonFiniteLossError, match=r"step 6 \(.*loss_l1=nan") as err:
+        fit(model, ToyDataset(8), toy_config(), tmp_path, progress=False)
+    assert err.value.last_checkpoint == tmp_path / "epoch_1.pth"
+    assert sorted(p.name for p in tmp_path.glob("*.pth")) == ["epoch_1.pth", "latest.pth"]
+    assert all(torch.isfinite(v).all() for v in model.state_dict().values() if v.is_floating_point())
+
+
+def test_assert_finite_refuses_nan_weights():
+    model = ToyDetector()
+    with torch.no_grad():
+        model.net[0].weight[0, 0] = float("inf")
+    with pytest.raises(FloatingPointError, match="net.0.weight"):
+        ckpt_io.assert_finite(model)
+
+
+def test_checkpoint_of_another_model_names_the_mismatch(tmp_path):
+    _run(tmp_path, stop_at_step=1)
+    other = ToyDetector(hidden=4)
+    other.extra = torch.nn.Linear(2, 2)
+    with pytest.raises(ValueError) as err:
+        ckpt_io.load_model_weights(other, tmp_path / "latest.pth", "other")
+    msg = str(err.value)
+    assert "config 'toy'" in msg and "'other'" in msg
+    assert "missing keys: extra.bias, extra.weight" in msg
+    assert "net.0.weight: checkpoint (8, 5) vs model (4, 5)" in msg
+
+
+def test_missing_checkpoints_are_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.pth"):
+        ckpt_io.load_checkpoint(tmp_path / "nope.pth")
+    with pytest.raises(FileNotFoundError, match="latest.pth"):
+        _run(tmp_path, resume=True)
+    (tmp_path / "junk.pth").write_text("not a checkpoint")
+    with pytest.raises(ValueError, match="junk.pth could not be read"):
+        ckpt_io.load_checkpoint(tmp_path / "junk.pth")
+
+
+def test_atomic_save_leaves_old_file_on_failure(tmp_path):
+    path = ckpt_io.save_checkpoint({"model": {"w": torch.ones(2)}}, tmp_path / "c.pth")
+
+    class Unpicklable:
+        def __reduce__(self):
+            raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):
+        ckpt_io.save_checkpoint({"model": {}, "bad": Unpicklable()}, path)
+    assert torch.equal(ckpt_io.load_checkpoint(path)["model"]["w"], torch.ones(2))
+    assert [p.name for p in tmp_path.iterdir()] == ["c.pth"]
+
+
+def test_rng_state_roundtrip():
+    import random
+
+    import numpy as np
+
+    state = ckpt_io.capture_rng_state()
+    first = (random.random(), np.random.rand(), torch.rand(1).item())
+    ckpt_io.restore_rng_state(state)
+    assert (random.random(), np.random.rand(), torch.rand(1).item()) == first
+
+
+def test_lr_schedule_warmup_then_cosine():
+    cfg = DetectorConfig().train
+    cfg.warmup_steps, cfg.warmup_ratio, cfg.min_lr_ratio = 10, 0.2, 0.01
+    assert lr_factor(0, 110, cfg) == pytest.approx(0.2)
+    assert lr_factor(5, 110, cfg) == pytest.approx(0.6)
+    assert lr_factor(10, 110, cfg) == pytest.approx(1.0)
+    # cosine half-way between the warm-up end (10) and the end (110)
+    assert lr_factor(60, 110, cfg) == pytest.approx(0.01 + 0.99 * 0.5)
+    assert lr_factor(110, 110, cfg) == pytest.approx(0.01)
+    tail = [lr_factor(s, 110, cfg) for s in range(10, 111)]
+    assert all(a >= b for a, b in zip(tail, tail[1:]))
+    # the scheduler applies the factor per optimiser step
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=1e-3)
+    sched = build_scheduler(opt, cfg, 110)
+    for _ in range(5):
+        opt.step()
+        sched.step()
+    assert opt.param_groups[0]["lr"] == pytest.approx(1e-3 * 0.6)
+    assert math.isclose(lr_factor(3, 3, cfg), 0.01)  # warm-up capped by a short run
