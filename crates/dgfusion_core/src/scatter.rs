@@ -1,1 +1,366 @@
-//! TODO(owner): see the issue assigned to this module.
+//! The IGPE four-neighbour scatter (paper Algorithm 2) and its backward.
+//!
+//! Forward, for a map `bev` of shape `(C, H, W)` and `K` features `f_k` of width `C`
+//! at continuous cells `(row_k, col_k)` with weights `w_k`:
+//!
+//! `out[:, r, c] = bev[:, r, c] + sum_k w_k f_k` over the `k` whose four neighbours
+//! `(r0, c0), (r0 + 1, c0), (r0, c0 + 1), (r0 + 1, c0 + 1)`, `r0 = floor(row_k)`,
+//! `c0 = floor(col_k)`, include `(r, c)`; neighbours outside the map are skipped.
+//!
+//! Backward, with `V_k` the valid neighbours of `k` and `g = d loss / d out`:
+//! `d bev = g`, `d f_k = w_k * G_k`, `d w_k = <f_k, G_k>` where `G_k = sum_{cell in V_k} g[:, cell]`.
+//!
+//! Arithmetic order (the same for any thread count): each output element starts from
+//! `bev` and adds the contributions `w_k * f_k[c]` in increasing `k`; `G_k` adds its
+//! cells in the order above; `<f_k, G_k>` uses the lane order of [`lane_dot`].
+//! Parallel loops split channels (forward) or features (backward), which never share
+//! an output element.
+
+use std::ops::{Add, AddAssign, Mul};
+
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::threads;
+
+/// The element types the kernels run on (`f32` for training, `f64` for gradcheck).
+pub trait Real: Copy + Default + Send + Sync + PartialEq + Add<Output = Self> + Mul<Output = Self> + AddAssign + 'static {}
+impl Real for f32 {}
+impl Real for f64 {}
+
+/// Linear cell indices `r * W + c` of the four neighbours of each feature, `-1` where
+/// the neighbour is outside the `(H, W)` map; order `(r0, c0), (r0 + 1, c0),
+/// (r0, c0 + 1), (r0 + 1, c0 + 1)`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CellPlan {
+    pub height: usize,
+    pub width: usize,
+    pub cells: Vec<[i64; 4]>,
+}
+
+/// Offsets `(dr, dc)` of the four neighbours, in the plan's order.
+const NEIGHBOURS: [(f64, f64); 4] = [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)];
+
+/// Plans the neighbours of continuous cells `(rows[k], cols[k])` on an `(height, width)` map.
+///
+/// Non-finite coordinates are an error naming `rows` or `cols` (a NaN centre has no
+/// neighbours to pick, and silently dropping it would hide a bug upstream).
+pub fn cell_plan(rows: &[f64], cols: &[f64], height: usize, width: usize) -> Result<CellPlan> {
+    if rows.len() != cols.len() {
+        return Err(Error::invalid("cols", format!("expected {} values (one per row), got {}", rows.len(), cols.len())));
+    }
+    if let Some(k) = rows.iter().position(|v| !v.is_finite()) {
+        return Err(Error::invalid("rows", format!("value {k} is not finite ({})", rows[k])));
+    }
+    if let Some(k) = cols.iter().position(|v| !v.is_finite()) {
+        return Err(Error::invalid("cols", format!("value {k} is not finite ({})", cols[k])));
+    }
+    let (h, w) = (height as f64, width as f64);
+    let cells = rows
+        .iter()
+        .zip(cols)
+        .map(|(&row, &col)| {
+            let (r0, c0) = (row.floor(), col.floor());
+            NEIGHBOURS.map(|(dr, dc)| {
+                let (r, c) = (r0 + dr, c0 + dc);
+                if r >= 0.0 && r < h && c >= 0.0 && c < w {
+                    r as i64 * width as i64 + c as i64
+                } else {
+                    -1
+                }
+            })
+        })
+        .collect();
+    Ok(CellPlan { height, width, cells })
+}
+
+/// Channels per block of the dense forward (one 64-byte line of `f32`).
+const BLOCK: usize = 16;
+/// Features per parallel job of the backward.
+const FEATURE_CHUNK: usize = 2048;
+
+impl CellPlan {
+    fn area(&self) -> usize {
+        self.height * self.width
+    }
+
+    /// True when enough cells are touched that a transposed (cell-major) copy of the
+    /// map pays for itself; both paths give the same bits.
+    fn dense(&self) -> bool {
+        16 * 4 * self.cells.len() >= self.area()
+    }
+
+    fn check<T>(&self, map_name: &'static str, map: &[T], channels: usize, features: &[T], weights: &[T]) -> Result<()> {
+        let k = self.cells.len();
+        if map.len() != channels * self.area() {
+            return Err(Error::invalid(map_name, format!("expected {channels} x {} x {} values, got {}", self.height, self.width, map.len())));
+        }
+        if features.len() != k * channels {
+            return Err(Error::invalid("features", format!("expected {k} rows (one per row/col) of width {channels} (the map's channels), got {} values", features.len())));
+        }
+        if weights.len() != k {
+            return Err(Error::invalid("weights", format!("expected {k} weights (one per feature), got {}", weights.len())));
+        }
+        Ok(())
+    }
+}
+
+/// The valid cells of one plan entry, in order.
+#[inline(always)]
+fn valid(cells: &[i64; 4]) -> impl Iterator<Item = usize> + '_ {
+    cells.iter().filter(|&&c| c >= 0).map(|&c| c as usize)
+}
+
+/// Forward scatter: a new `(C, H, W)` map (see the module docs). `bev` is `(C, H, W)`
+/// row-major, `features` `(K, C)`, `weights` `(K,)`, `K = plan.cells.len()`.
+pub fn scatter_forward<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features: &[T], weights: &[T]) -> Result<Vec<T>> {
+    plan.check("bev", bev, channels, features, weights)?;
+    let hw = plan.area();
+    if channels == 0 || hw == 0 {
+        return Ok(bev.to_vec());
+    }
+    if !plan.dense() {
+        let mut out = bev.to_vec();
+        for (k, cells) in plan.cells.iter().enumerate() {
+            let (f, w) = (&features[k * channels..(k + 1) * channels], weights[k]);
+            for cell in valid(cells) {
+                for (c, &fc) in f.iter().enumerate() {
+                    out[c * hw + cell] += w * fc;
+                }
+            }
+        }
+        return Ok(out);
+    }
+    let mut out = vec![T::default(); bev.len()];
+    threads::install(|| {
+        out.par_chunks_mut(BLOCK * hw).enumerate().for_each_init(
+            || vec![T::default(); BLOCK * hw],
+            |scratch, (b, planes)| forward_block(bev, channels, plan, features, weights, b * BLOCK, planes, scratch),
+        )
+    });
+    Ok(out)
+}
+
+/// Channels `c0..c0 + planes.len() / HW` of the dense forward, accumulated in `scratch`,
+/// a cell-major `(HW, BLOCK)` copy of the block, so each feature touches four short
+/// contiguous runs.
+#[allow(clippy::too_many_arguments)]
+fn forward_block<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features: &[T], weights: &[T], c0: usize, planes: &mut [T], scratch: &mut [T]) {
+    let hw = plan.area();
+    let bw = planes.len() / hw;
+    let src = &bev[c0 * hw..(c0 + bw) * hw];
+    for (cell, s) in scratch.chunks_exact_mut(BLOCK).enumerate() {
+        for j in 0..bw {
+            s[j] = src[j * hw + cell];
+        }
+    }
+    for (k, cells) in plan.cells.iter().enumerate() {
+        let f = &features[k * channels + c0..k * channels + c0 + bw];
+        let w = weights[k];
+        let mut v = [T::default(); BLOCK];
+        if let Ok(full) = <&[T; BLOCK]>::try_from(f) {
+            for j in 0..BLOCK {
+                v[j] = w * full[j];
+            }
+        } else {
+            for (vj, &fj) in v.iter_mut().zip(f) {
+                *vj = w * fj;
+            }
+        }
+        for cell in valid(cells) {
+            let s: &mut [T; BLOCK] = (&mut scratch[cell * BLOCK..(cell + 1) * BLOCK]).try_into().unwrap();
+            for j in 0..BLOCK {
+                s[j] += v[j];
+            }
+        }
+    }
+    for (j, plane) in planes.chunks_exact_mut(hw).enumerate() {
+        for (cell, o) in plane.iter_mut().enumerate() {
+            *o = scratch[cell * BLOCK + j];
+        }
+    }
+}
+
+/// Lanes of [`lane_dot`].
+const DOT_LANES: usize = 8;
+
+/// `<a, b>` with lane `l` summing `a[d] * b[d]` for `d = l, l + 8, ...` from 0, then
+/// `((x0 + x4) + (x2 + x6)) + ((x1 + x5) + (x3 + x7))`.
+pub fn lane_dot<T: Real>(a: &[T], b: &[T]) -> T {
+    let mut x = [T::default(); DOT_LANES];
+    let mut ca = a.chunks_exact(DOT_LANES);
+    let mut cb = b.chunks_exact(DOT_LANES);
+    for (p, q) in (&mut ca).zip(&mut cb) {
+        for l in 0..DOT_LANES {
+            x[l] += p[l] * q[l];
+        }
+    }
+    for (l, (p, q)) in ca.remainder().iter().zip(cb.remainder()).enumerate() {
+        x[l] += *p * *q;
+    }
+    ((x[0] + x[4]) + (x[2] + x[6])) + ((x[1] + x[5]) + (x[3] + x[7]))
+}
+
+/// Backward scatter: `(d features (K, C), d weights (K,))` for `grad_out` `(C, H, W)`
+/// (`d bev` is `grad_out` itself). See the module docs.
+pub fn scatter_backward<T: Real>(grad_out: &[T], channels: usize, plan: &CellPlan, features: &[T], weights: &[T]) -> Result<(Vec<T>, Vec<T>)> {
+    plan.check("grad_out", grad_out, channels, features, weights)?;
+    let (k, hw) = (plan.cells.len(), plan.area());
+    let mut grad_features = vec![T::default(); k * channels];
+    let mut grad_weights = vec![T::default(); k];
+    if channels == 0 || k == 0 {
+        return Ok((grad_features, grad_weights));
+    }
+    // Cell-major copy of grad_out when dense: each G_k then reads four contiguous rows.
+    let cell_major = plan.dense().then(|| transpose(grad_out, channels, hw));
+    let job = |(chunk, (gf, gw)): (usize, (&mut [T], &mut [T]))| {
+        for (i, (g, gwk)) in gf.chunks_exact_mut(channels).zip(gw.iter_mut()).enumerate() {
+            let kk = chunk * FEATURE_CHUNK + i;
+            for cell in valid(&plan.cells[kk]) {
+                match &cell_major {
+                    Some(t) => g.iter_mut().zip(&t[cell * channels..(cell + 1) * channels]).for_each(|(a, &b)| *a += b),
+                    None => g.iter_mut().enumerate().for_each(|(c, a)| *a += grad_out[c * hw + cell]),
+                }
+            }
+            let f = &features[kk * channels..(kk + 1) * channels];
+            *gwk = lane_dot(f, g);
+            let w = weights[kk];
+            g.iter_mut().for_each(|a| *a = w * *a);
+        }
+    };
+    let chunks = grad_features.par_chunks_mut(FEATURE_CHUNK * channels).zip(grad_weights.par_chunks_mut(FEATURE_CHUNK));
+    threads::install(|| chunks.enumerate().for_each(job));
+    Ok((grad_features, grad_weights))
+}
+
+/// `(C, HW)` -> `(HW, C)`, parallel over cell ranges.
+fn transpose<T: Real>(map: &[T], channels: usize, hw: usize) -> Vec<T> {
+    const CELLS: usize = 256;
+    let mut out = vec![T::default(); map.len()];
+    threads::install(|| {
+        out.par_chunks_mut(CELLS * channels).enumerate().for_each(|(b, rows)| {
+            let cell0 = b * CELLS;
+            for c in 0..channels {
+                let plane = &map[c * hw + cell0..];
+                for (i, row) in rows.chunks_exact_mut(channels).enumerate() {
+                    row[c] = plane[i];
+                }
+            }
+        })
+    });
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// The module docs' formulas as plain loops over `(k, cell, channel)`.
+    fn reference(bev: &[f64], c: usize, h: usize, w: usize, rows: &[f64], cols: &[f64], f: &[f64], wt: &[f64]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let mut out = bev.to_vec();
+        let g: Vec<f64> = (0..bev.len()).map(|i| ((i * 37 % 11) as f64) - 5.0).collect();
+        let (mut gf, mut gw) = (vec![0.0; f.len()], vec![0.0; wt.len()]);
+        for k in 0..rows.len() {
+            let (r0, c0) = (rows[k].floor() as i64, cols[k].floor() as i64);
+            for (r, cc) in [(r0, c0), (r0 + 1, c0), (r0, c0 + 1), (r0 + 1, c0 + 1)] {
+                if r < 0 || cc < 0 || r >= h as i64 || cc >= w as i64 {
+                    continue;
+                }
+                let cell = r as usize * w + cc as usize;
+                for ch in 0..c {
+                    out[ch * h * w + cell] += wt[k] * f[k * c + ch];
+                    gf[k * c + ch] += wt[k] * g[ch * h * w + cell];
+                    gw[k] += f[k * c + ch] * g[ch * h * w + cell];
+                }
+            }
+        }
+        (out, gf, gw)
+    }
+
+    #[test]
+    fn plan_hand_cases() {
+        let p = cell_plan(&[0.5, 2.0, -0.5, 2.9, -2.0], &[1.2, 3.99, 0.0, 0.0, 0.0], 3, 4).unwrap();
+        assert_eq!(p.cells[0], [1, 5, 2, 6]); // (0,1) (1,1) (0,2) (1,2)
+        assert_eq!(p.cells[1], [11, -1, -1, -1]); // (2,3): everything else is outside
+        assert_eq!(p.cells[2], [-1, 0, -1, 1]); // row -1 is outside
+        assert_eq!(p.cells[3], [8, -1, 9, -1]);
+        assert_eq!(p.cells[4], [-1; 4]); // rows -2 and -1
+        assert!(cell_plan(&[f64::NAN], &[0.0], 3, 3).unwrap_err().to_string().starts_with("rows:"));
+        assert!(cell_plan(&[0.0], &[f64::INFINITY], 3, 3).unwrap_err().to_string().starts_with("cols:"));
+        assert!(cell_plan(&[0.0], &[], 3, 3).unwrap_err().to_string().starts_with("cols:"));
+        assert_eq!(cell_plan(&[1e30, -1e30], &[0.0, 0.0], 3, 3).unwrap().cells, vec![[-1; 4]; 2]);
+    }
+
+    #[test]
+    fn validation_and_empty() {
+        let p = cell_plan(&[0.0], &[0.0], 2, 2).unwrap();
+        let e = |r: Result<Vec<f32>>| r.unwrap_err().to_string();
+        assert!(e(scatter_forward(&[0.0f32; 7], 2, &p, &[1.0, 1.0], &[1.0])).starts_with("bev:"));
+        assert!(e(scatter_forward(&[0.0f32; 8], 2, &p, &[1.0], &[1.0])).starts_with("features:"));
+        assert!(e(scatter_forward(&[0.0f32; 8], 2, &p, &[1.0, 1.0], &[])).starts_with("weights:"));
+        let empty = cell_plan(&[], &[], 2, 2).unwrap();
+        assert_eq!(scatter_forward(&[1.0f32; 8], 2, &empty, &[], &[]).unwrap(), vec![1.0; 8]);
+        let (gf, gw) = scatter_backward(&[1.0f32; 8], 2, &empty, &[], &[]).unwrap();
+        assert!(gf.is_empty() && gw.is_empty());
+    }
+
+    #[test]
+    fn sparse_and_dense_paths_agree_bitwise() {
+        // 64 features on a 20x20 map is dense; the same features one by one are sparse.
+        let (c, h, w, k) = (19, 20, 20, 64);
+        let bev: Vec<f32> = (0..c * h * w).map(|i| (i as f32 * 0.37).sin()).collect();
+        let rows: Vec<f64> = (0..k).map(|i| (i as f64 * 3.61) % 22.0 - 0.7).collect();
+        let cols: Vec<f64> = (0..k).map(|i| (i as f64 * 5.37) % 21.0 - 0.5).collect();
+        let f: Vec<f32> = (0..k * c).map(|i| (i as f32 * 0.11).cos()).collect();
+        let wt: Vec<f32> = (0..k).map(|i| 1.0 - i as f32 / k as f32).collect();
+        let plan = cell_plan(&rows, &cols, h, w).unwrap();
+        assert!(plan.dense());
+        let dense = scatter_forward(&bev, c, &plan, &f, &wt).unwrap();
+        let mut sparse = bev.clone();
+        for i in 0..k {
+            let one = CellPlan { cells: vec![plan.cells[i]], ..plan.clone() };
+            assert!(!one.dense());
+            sparse = scatter_forward(&sparse, c, &one, &f[i * c..(i + 1) * c], &wt[i..i + 1]).unwrap();
+        }
+        assert_eq!(dense, sparse);
+        let g: Vec<f32> = (0..c * h * w).map(|i| (i as f32 * 0.7).cos()).collect();
+        let (gf, gw) = scatter_backward(&g, c, &plan, &f, &wt).unwrap();
+        for i in 0..k {
+            let one = CellPlan { cells: vec![plan.cells[i]], ..plan.clone() };
+            let (gf1, gw1) = scatter_backward(&g, c, &one, &f[i * c..(i + 1) * c], &wt[i..i + 1]).unwrap();
+            assert_eq!(&gf[i * c..(i + 1) * c], &gf1[..]);
+            assert_eq!(gw[i], gw1[0]);
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn matches_reference(
+            (c, h, w) in (1usize..21, 1usize..7, 1usize..7),
+            k in 0usize..80,
+            seed in 0u64..1000,
+        ) {
+            let rnd = |i: usize, s: u64| (((i as u64 + 1) * 2654435761 + s * 40503) % 1000) as f64 / 1000.0;
+            let bev: Vec<f64> = (0..c * h * w).map(|i| rnd(i, seed) - 0.5).collect();
+            // Coordinates from one cell outside the map to one beyond it, some exactly integral.
+            let rows: Vec<f64> = (0..k).map(|i| if i % 7 == 0 { (i % (h + 2)) as f64 - 1.0 } else { rnd(i, seed + 1) * (h as f64 + 2.0) - 1.5 }).collect();
+            let cols: Vec<f64> = (0..k).map(|i| rnd(i, seed + 2) * (w as f64 + 2.0) - 1.5).collect();
+            let f: Vec<f64> = (0..k * c).map(|i| rnd(i, seed + 3) * 2.0 - 1.0).collect();
+            let wt: Vec<f64> = (0..k).map(|i| rnd(i, seed + 4)).collect();
+            let plan = cell_plan(&rows, &cols, h, w).unwrap();
+            let out = scatter_forward(&bev, c, &plan, &f, &wt).unwrap();
+            let g: Vec<f64> = (0..bev.len()).map(|i| ((i * 37 % 11) as f64) - 5.0).collect();
+            let (gf, gw) = scatter_backward(&g, c, &plan, &f, &wt).unwrap();
+            let (want, want_gf, want_gw) = reference(&bev, c, h, w, &rows, &cols, &f, &wt);
+            let close = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-9 * (1.0 + y.abs()));
+            prop_assert!(close(&out, &want));
+            prop_assert!(close(&gf, &want_gf));
+            prop_assert!(close(&gw, &want_gw));
+            // f32 gives the same result as f64 up to rounding.
+            let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+            let out32 = scatter_forward(&to32(&bev), c, &plan, &to32(&f), &to32(&wt)).unwrap();
+            prop_assert!(out32.iter().zip(&want).all(|(x, y)| (*x as f64 - y).abs() <= 1e-4 * (1.0 + y.abs())));
+        }
+    }
+}

@@ -1,5 +1,158 @@
+//! Bindings of the instance kernels: DIPM matching and the four-neighbour scatter.
+//!
+//! The Python wrapper `dgfusion.ops.instance` converts and validates shapes; these
+//! functions only move arrays across and release the GIL around the kernels.
+
+use numpy::{Element, PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
-pub(super) fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+use crate::boxes::boxes_from_rows;
+use crate::grouping::{GroupTable, Strategy};
+use crate::matching::{self, Instances};
+use crate::scatter::{self, CellPlan, Real};
+
+/// `(N, 2)` int64 array of index pairs.
+fn pairs<'py>(py: Python<'py>, rows: Vec<[usize; 2]>) -> PyResult<Bound<'py, PyAny>> {
+    let n = rows.len();
+    let flat: Vec<i64> = rows.into_iter().flat_map(|[a, b]| [a as i64, b as i64]).collect();
+    Ok(PyArray1::from_vec(py, flat).reshape([n, 2])?.into_any())
+}
+
+/// A strategy name or an explicit class-to-group sequence.
+fn group_table(grouping: &Bound<'_, PyAny>) -> PyResult<GroupTable> {
+    if let Ok(name) = grouping.extract::<String>() {
+        return Ok(GroupTable::from_strategy(Strategy::parse("grouping", &name)?));
+    }
+    let groups: Vec<i64> = grouping.extract()?;
+    Ok(GroupTable::from_groups("grouping", &groups)?)
+}
+
+#[pyfunction]
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn match_instances<'py>(
+    py: Python<'py>,
+    lidar_boxes: PyReadonlyArray2<'py, f32>,
+    camera_boxes: PyReadonlyArray2<'py, f32>,
+    lidar_features: PyReadonlyArray2<'py, f32>,
+    camera_features: PyReadonlyArray2<'py, f32>,
+    lidar_labels: PyReadonlyArray1<'py, i64>,
+    camera_labels: PyReadonlyArray1<'py, i64>,
+    iou_threshold: f32,
+    grouping: &Bound<'py, PyAny>,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let table = group_table(grouping)?;
+    let lb = boxes_from_rows("lidar_boxes", lidar_boxes.as_slice()?, lidar_boxes.shape()[1])?;
+    let cb = boxes_from_rows("camera_boxes", camera_boxes.as_slice()?, camera_boxes.shape()[1])?;
+    let lidar = Instances { boxes: &lb, features: lidar_features.as_slice()?, width: lidar_features.shape()[1], labels: lidar_labels.as_slice()? };
+    let camera = Instances { boxes: &cb, features: camera_features.as_slice()?, width: camera_features.shape()[1], labels: camera_labels.as_slice()? };
+    let m = py.detach(|| matching::match_instances(&lidar, &camera, iou_threshold, &table))?;
+    Ok((
+        pairs(py, m.eip)?,
+        PyArray1::from_vec(py, m.eip_iou).into_any(),
+        pairs(py, m.c_hip)?,
+        PyArray1::from_vec(py, m.c_hip_similarity).into_any(),
+        pairs(py, m.l_hip)?,
+        PyArray1::from_vec(py, m.l_hip_similarity).into_any(),
+    ))
+}
+
+fn plan(rows: &PyReadonlyArray1<'_, f64>, cols: &PyReadonlyArray1<'_, f64>, height: usize, width: usize) -> PyResult<CellPlan> {
+    Ok(scatter::cell_plan(rows.as_slice()?, cols.as_slice()?, height, width)?)
+}
+
+#[pyfunction]
+fn four_neighbour_cell_plan<'py>(py: Python<'py>, rows: PyReadonlyArray1<'py, f64>, cols: PyReadonlyArray1<'py, f64>, height: usize, width: usize) -> PyResult<Bound<'py, PyAny>> {
+    let p = plan(&rows, &cols, height, width)?;
+    let k = p.cells.len();
+    let flat: Vec<i64> = p.cells.into_iter().flatten().collect();
+    Ok(PyArray1::from_vec(py, flat).reshape([k, 4])?.into_any())
+}
+
+fn forward<'py, T: Real + Element>(
+    py: Python<'py>,
+    bev: PyReadonlyArray3<'py, T>,
+    rows: PyReadonlyArray1<'py, f64>,
+    cols: PyReadonlyArray1<'py, f64>,
+    features: PyReadonlyArray2<'py, T>,
+    weights: PyReadonlyArray1<'py, T>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let [c, h, w] = [bev.shape()[0], bev.shape()[1], bev.shape()[2]];
+    let p = plan(&rows, &cols, h, w)?;
+    let (b, f, wt) = (bev.as_slice()?, features.as_slice()?, weights.as_slice()?);
+    let out = py.detach(|| scatter::scatter_forward(b, c, &p, f, wt))?;
+    Ok(PyArray1::from_vec(py, out).reshape([c, h, w])?.into_any())
+}
+
+fn backward<'py, T: Real + Element>(
+    py: Python<'py>,
+    grad_out: PyReadonlyArray3<'py, T>,
+    rows: PyReadonlyArray1<'py, f64>,
+    cols: PyReadonlyArray1<'py, f64>,
+    features: PyReadonlyArray2<'py, T>,
+    weights: PyReadonlyArray1<'py, T>,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let [c, h, w] = [grad_out.shape()[0], grad_out.shape()[1], grad_out.shape()[2]];
+    let p = plan(&rows, &cols, h, w)?;
+    let k = p.cells.len();
+    let (g, f, wt) = (grad_out.as_slice()?, features.as_slice()?, weights.as_slice()?);
+    let (gf, gw) = py.detach(|| scatter::scatter_backward(g, c, &p, f, wt))?;
+    Ok((PyArray1::from_vec(py, gf).reshape([k, c])?.into_any(), PyArray1::from_vec(py, gw).into_any()))
+}
+
+#[pyfunction]
+fn four_neighbour_scatter_f32<'py>(
+    py: Python<'py>,
+    bev: PyReadonlyArray3<'py, f32>,
+    rows: PyReadonlyArray1<'py, f64>,
+    cols: PyReadonlyArray1<'py, f64>,
+    features: PyReadonlyArray2<'py, f32>,
+    weights: PyReadonlyArray1<'py, f32>,
+) -> PyResult<Bound<'py, PyAny>> {
+    forward(py, bev, rows, cols, features, weights)
+}
+
+#[pyfunction]
+fn four_neighbour_scatter_f64<'py>(
+    py: Python<'py>,
+    bev: PyReadonlyArray3<'py, f64>,
+    rows: PyReadonlyArray1<'py, f64>,
+    cols: PyReadonlyArray1<'py, f64>,
+    features: PyReadonlyArray2<'py, f64>,
+    weights: PyReadonlyArray1<'py, f64>,
+) -> PyResult<Bound<'py, PyAny>> {
+    forward(py, bev, rows, cols, features, weights)
+}
+
+#[pyfunction]
+fn four_neighbour_scatter_backward_f32<'py>(
+    py: Python<'py>,
+    grad_out: PyReadonlyArray3<'py, f32>,
+    rows: PyReadonlyArray1<'py, f64>,
+    cols: PyReadonlyArray1<'py, f64>,
+    features: PyReadonlyArray2<'py, f32>,
+    weights: PyReadonlyArray1<'py, f32>,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    backward(py, grad_out, rows, cols, features, weights)
+}
+
+#[pyfunction]
+fn four_neighbour_scatter_backward_f64<'py>(
+    py: Python<'py>,
+    grad_out: PyReadonlyArray3<'py, f64>,
+    rows: PyReadonlyArray1<'py, f64>,
+    cols: PyReadonlyArray1<'py, f64>,
+    features: PyReadonlyArray2<'py, f64>,
+    weights: PyReadonlyArray1<'py, f64>,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    backward(py, grad_out, rows, cols, features, weights)
+}
+
+pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(match_instances, m)?)?;
+    m.add_function(wrap_pyfunction!(four_neighbour_cell_plan, m)?)?;
+    m.add_function(wrap_pyfunction!(four_neighbour_scatter_f32, m)?)?;
+    m.add_function(wrap_pyfunction!(four_neighbour_scatter_f64, m)?)?;
+    m.add_function(wrap_pyfunction!(four_neighbour_scatter_backward_f32, m)?)?;
+    m.add_function(wrap_pyfunction!(four_neighbour_scatter_backward_f64, m)?)?;
     Ok(())
 }

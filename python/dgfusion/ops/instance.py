@@ -1,0 +1,280 @@
+"""Instance ops on the Rust core: DIPM matching and the IGPE four-neighbour scatter.
+
+numpy in gives numpy out; a torch tensor in gives tensors out on the input's device.
+Both ops give bit-identical output for any :func:`dgfusion.ops.set_num_threads` value.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from dgfusion import _core
+from dgfusion.ops._convert import as_array, device_of, is_torch, like
+
+__all__ = ["InstanceMatches", "four_neighbour_scatter", "match_instances"]
+
+Array = np.ndarray | torch.Tensor
+
+
+@dataclass(frozen=True)
+class InstanceMatches:
+    """DIPM output for one sample (numpy arrays, or tensors for torch input).
+
+    ``eip (N_E, 2)`` int64 rows ``[lidar, camera]`` sorted by LiDAR index, with their
+    BEV IoUs ``eip_iou (N_E,)``; ``c_hip (N_CH, 2)`` rows ``[camera, lidar]`` sorted by
+    camera index, with ``c_hip_similarity (N_CH,)`` (camera-feature dot product with
+    the EIP camera instance); ``l_hip (N_LH, 2)`` rows ``[lidar, camera]`` sorted by
+    LiDAR index, with ``l_hip_similarity (N_LH,)`` (LiDAR-feature dot product).
+    """
+
+    eip: Array
+    eip_iou: Array
+    c_hip: Array
+    c_hip_similarity: Array
+    l_hip: Array
+    l_hip_similarity: Array
+
+
+def _rows(value: Any, name: str, min_cols: int | None = None, dtype: type = np.float32) -> np.ndarray:
+    """A 2-D array; an empty input of any shape is ``(0, min_cols or 0)``."""
+    arr = as_array(value, name, dtype=dtype)
+    if arr.size == 0 and arr.ndim != 2:
+        arr = arr.reshape(0, min_cols or 0)
+    if arr.ndim != 2:
+        raise ValueError(f"{name}: expected a 2-D array, got shape {tuple(arr.shape)}")
+    if min_cols is not None and arr.shape[1] < min_cols:
+        raise ValueError(f"{name}: expected at least {min_cols} columns, got shape {tuple(arr.shape)}")
+    return arr
+
+
+def _labels(value: Any, name: str) -> np.ndarray:
+    raw = value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
+    if raw.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if raw.dtype.kind not in "iu":
+        raise TypeError(f"{name}: expected integer class labels, got dtype {raw.dtype}")
+    if raw.ndim != 1:
+        raise ValueError(f"{name}: expected a 1-D array, got shape {tuple(raw.shape)}")
+    return np.ascontiguousarray(raw, dtype=np.int64)
+
+
+def _grouping(grouping: Any) -> str | list[int]:
+    """A strategy name, or an explicit class-to-group sequence as a list of ints."""
+    if isinstance(grouping, str):
+        return grouping
+    if isinstance(grouping, (Sequence, np.ndarray, torch.Tensor)):
+        table = _labels(grouping, "grouping")
+        if table.size == 0:
+            raise ValueError("grouping: the class-to-group table is empty")
+        return table.tolist()
+    raise TypeError(f"grouping: expected 'collision', 'cbgs', 'none' or a class-to-group sequence, got {type(grouping).__name__}")
+
+
+def match_instances(
+    lidar_boxes: Array,
+    camera_boxes: Array,
+    lidar_features: Array,
+    camera_features: Array,
+    lidar_labels: Array,
+    camera_labels: Array,
+    iou_threshold: float = 0.7,
+    grouping: str | Sequence[int] = "cbgs",
+) -> InstanceMatches:
+    """DIPM (paper Sec. III-B): easy pairs by LiDAR-dominant BEV IoU, hard pairs by dot products.
+
+    Args:
+        lidar_boxes: ``(N_L, >=7)`` boxes ``(x, y, z, dx, dy, dz, yaw, ...)`` of the LiDAR instances.
+        camera_boxes: ``(N_C, >=7)`` boxes of the camera instances.
+        lidar_features: ``(N_L, D_L)`` LiDAR instance features ``I_L``.
+        camera_features: ``(N_C, D_C)`` camera instance features ``I_C`` (``D_C`` may differ from ``D_L``).
+        lidar_labels, camera_labels: ``(N_L,)``, ``(N_C,)`` integer class labels.
+        iou_threshold: the paper's ``eta``; a stage-1 pair needs ``IoU >= eta``.
+        grouping: ``"collision"`` (a), ``"cbgs"`` (b), ``"none"`` (c), or a sequence whose
+            entry ``l`` is the group of label ``l``. A label outside the table is a ``ValueError``.
+
+    Stage 1: LiDAR ``i`` takes ``j = argmax_j IoU(i, j)`` (first on ties) if ``IoU >= eta``;
+    a camera instance taken by several LiDAR instances goes to the highest IoU (ties: lowest
+    LiDAR index) and the others stay unmatched; pairs across groups are dropped. Stage 2:
+    every camera (LiDAR) instance outside the EIP is paired with the LiDAR (camera) partner
+    of its most similar EIP instance of the same modality (first on ties), unless their
+    groups differ. No EIP gives no HIP.
+    """
+    torch_out = is_torch(lidar_boxes, camera_boxes, lidar_features, camera_features, lidar_labels, camera_labels)
+    device = device_of(lidar_boxes, camera_boxes, lidar_features, camera_features, lidar_labels, camera_labels)
+    if isinstance(iou_threshold, bool) or not isinstance(iou_threshold, numbers.Real) or math.isnan(iou_threshold):
+        raise ValueError(f"iou_threshold: expected a number, got {iou_threshold!r}")
+    eip, eip_iou, c_hip, c_sim, l_hip, l_sim = _core.match_instances(
+        _rows(lidar_boxes, "lidar_boxes", min_cols=7),
+        _rows(camera_boxes, "camera_boxes", min_cols=7),
+        _rows(lidar_features, "lidar_features"),
+        _rows(camera_features, "camera_features"),
+        _labels(lidar_labels, "lidar_labels"),
+        _labels(camera_labels, "camera_labels"),
+        float(iou_threshold),
+        _grouping(grouping),
+    )
+    out = (like(a, torch_out, device) for a in (eip, eip_iou, c_hip, c_sim, l_hip, l_sim))
+    return InstanceMatches(*out)
+
+
+# --- four-neighbour scatter -------------------------------------------------------------
+
+
+def _check_scatter_shapes(bev, rows, cols, features, weights) -> None:
+    """``ValueError`` naming the argument when the shapes do not fit ``bev (C, H, W)``."""
+    if bev.ndim != 3:
+        raise ValueError(f"bev: expected a (C, H, W) map, got shape {tuple(bev.shape)}")
+    k = rows.shape[0] if rows.ndim == 1 else -1
+    if rows.ndim != 1:
+        raise ValueError(f"rows: expected a 1-D array, got shape {tuple(rows.shape)}")
+    if tuple(cols.shape) != (k,):
+        raise ValueError(f"cols: expected shape ({k},) like rows, got {tuple(cols.shape)}")
+    if tuple(features.shape) != (k, bev.shape[0]):
+        raise ValueError(f"features: expected shape ({k}, {bev.shape[0]}) (one row per row/col, width C of bev), got {tuple(features.shape)}")
+    if tuple(weights.shape) != (k,):
+        raise ValueError(f"weights: expected shape ({k},), got {tuple(weights.shape)}")
+
+
+def _cell_plan(rows: torch.Tensor, cols: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """``(K, 4)`` int64 linear cells (``-1`` outside) on the CPU; see :func:`four_neighbour_scatter`."""
+    r = rows.detach().to("cpu", torch.float64).contiguous().numpy()
+    c = cols.detach().to("cpu", torch.float64).contiguous().numpy()
+    return torch.from_numpy(_core.four_neighbour_cell_plan(r, c, height, width))
+
+
+def _kernel_dtype(dtype: torch.dtype) -> torch.dtype:
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def _numpy_args(*tensors: torch.Tensor, dtype: torch.dtype) -> list[np.ndarray]:
+    return [t.detach().to(dtype).contiguous().numpy() for t in tensors]
+
+
+def _f64(t: torch.Tensor) -> np.ndarray:
+    return t.detach().to(torch.float64).contiguous().numpy()
+
+
+def scatter_with_plan(bev: torch.Tensor, plan: torch.Tensor, features: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """The forward with torch ops on any device (the CUDA path): ``plan (K, 4)`` from the Rust planner."""
+    c, h, w = bev.shape
+    plan = plan.to(bev.device)
+    valid = plan >= 0
+    k_of = torch.arange(plan.shape[0], device=bev.device).unsqueeze(1).expand_as(plan)[valid]
+    out = bev.clone().reshape(c, h * w)
+    out.index_add_(1, plan[valid], (weights[:, None] * features)[k_of].t())
+    return out.reshape(c, h, w)
+
+
+def scatter_backward_with_plan(
+    grad_out: torch.Tensor, plan: torch.Tensor, features: torch.Tensor, weights: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(d features, d weights)`` with torch ops on any device (the CUDA path)."""
+    c = grad_out.shape[0]
+    plan = plan.to(grad_out.device)
+    valid = plan >= 0
+    k_of = torch.arange(plan.shape[0], device=grad_out.device).unsqueeze(1).expand_as(plan)[valid]
+    gathered = torch.zeros_like(features)
+    gathered.index_add_(0, k_of, grad_out.reshape(c, -1)[:, plan[valid]].t())
+    return weights[:, None] * gathered, (features * gathered).sum(dim=1)
+
+
+@torch.library.custom_op("dgfusion::four_neighbour_scatter", mutates_args=())
+def _scatter_op(bev: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, features: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    c, h, w = bev.shape
+    if bev.device.type != "cpu":
+        return scatter_with_plan(bev, _cell_plan(rows, cols, h, w), features, weights)
+    kd = _kernel_dtype(bev.dtype)
+    fn = _core.four_neighbour_scatter_f64 if kd == torch.float64 else _core.four_neighbour_scatter_f32
+    b, f, wt = _numpy_args(bev, features, weights, dtype=kd)
+    return torch.from_numpy(fn(b, _f64(rows), _f64(cols), f, wt)).to(bev.dtype)
+
+
+@_scatter_op.register_fake
+def _(bev, rows, cols, features, weights):
+    return torch.empty_like(bev)
+
+
+@torch.library.custom_op("dgfusion::four_neighbour_scatter_backward", mutates_args=())
+def _scatter_backward_op(
+    grad_out: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, features: torch.Tensor, weights: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    c, h, w = grad_out.shape
+    if grad_out.device.type != "cpu":
+        return scatter_backward_with_plan(grad_out, _cell_plan(rows, cols, h, w), features, weights)
+    kd = _kernel_dtype(features.dtype)
+    fn = _core.four_neighbour_scatter_backward_f64 if kd == torch.float64 else _core.four_neighbour_scatter_backward_f32
+    g, f, wt = _numpy_args(grad_out, features, weights, dtype=kd)
+    gf, gw = fn(g, _f64(rows), _f64(cols), f, wt)
+    return torch.from_numpy(gf).to(features.dtype), torch.from_numpy(gw).to(weights.dtype)
+
+
+@_scatter_backward_op.register_fake
+def _(grad_out, rows, cols, features, weights):
+    return torch.empty_like(features), torch.empty_like(weights)
+
+
+def _setup_context(ctx, inputs, output) -> None:
+    _, rows, cols, features, weights = inputs
+    ctx.save_for_backward(rows, cols, features, weights)
+
+
+def _backward(ctx, grad_out):
+    rows, cols, features, weights = ctx.saved_tensors
+    grad_features, grad_weights = _scatter_backward_op(grad_out.contiguous(), rows, cols, features, weights)
+    return grad_out, None, None, grad_features, grad_weights
+
+
+_scatter_op.register_autograd(_backward, setup_context=_setup_context)
+
+
+def four_neighbour_scatter(bev: Array, rows: Array, cols: Array, features: Array, weights: Array) -> Array:
+    """IGPE scatter (paper Algorithm 2): ``bev + sum_k w_k f_k`` at the four cells around each centre.
+
+    Args:
+        bev: ``(C, H, W)`` map (``F_L`` of one sample).
+        rows, cols: ``(K,)`` continuous cell coordinates of the LiDAR instance centres
+            (from :meth:`dgfusion.conventions.BevGrid.to_cell`); must be finite.
+        features: ``(K, C)`` features ``f_k`` to add (the excited camera instances).
+        weights: ``(K,)`` weights ``w_k``.
+
+    Returns:
+        A new ``(C, H, W)`` map: ``f_k * w_k`` is added at ``(r0, c0), (r0 + 1, c0),
+        (r0, c0 + 1), (r0 + 1, c0 + 1)`` with ``r0 = floor(row_k)``, ``c0 = floor(col_k)``;
+        cells outside the map are skipped and contributions accumulate.
+
+    With torch tensors the op is differentiable in ``bev``, ``features`` and ``weights``
+    (the Rust backward on CPU). On CUDA the cell plan is computed from ``rows``/``cols``
+    on the CPU and applied on the device with ``index_add_``; the map never leaves it.
+    ``float32`` and ``float64`` run natively; other float dtypes go through ``float32``
+    on the CPU. Non-finite ``rows``/``cols`` are a ``ValueError``.
+    """
+    if not is_torch(bev, rows, cols, features, weights):
+        b = as_array(bev, "bev", dtype=np.float64 if np.asarray(bev).dtype == np.float64 else np.float32)
+        r, c = as_array(rows, "rows", dtype=np.float64), as_array(cols, "cols", dtype=np.float64)
+        f, w = as_array(features, "features", dtype=b.dtype), as_array(weights, "weights", dtype=b.dtype)
+        if r.size == 0 and f.size == 0 and w.size == 0 and b.ndim == 3:
+            r = c = w = r.reshape(0)
+            f = f.reshape(0, b.shape[0])
+        _check_scatter_shapes(b, r, c, f, w)
+        fn = _core.four_neighbour_scatter_f64 if b.dtype == np.float64 else _core.four_neighbour_scatter_f32
+        return fn(b, r, c, f, w)
+    device = device_of(bev, rows, cols, features, weights)
+    tensors = [
+        v if isinstance(v, torch.Tensor) else torch.as_tensor(np.asarray(v), device=device)
+        for v in (bev, rows, cols, features, weights)
+    ]
+    b, r, c, f, w = tensors
+    if not b.is_floating_point():
+        raise TypeError(f"bev: expected a floating-point map, got dtype {b.dtype}")
+    if r.numel() == 0 and f.numel() == 0 and w.numel() == 0 and b.ndim == 3:
+        r, c, w = r.reshape(0), c.reshape(0), w.reshape(0).to(b.dtype)
+        f = f.reshape(0, b.shape[0])
+    _check_scatter_shapes(b, r, c, f, w)
+    return _scatter_op(b.contiguous(), r, c, f.to(b.dtype).contiguous(), w.to(b.dtype).contiguous())
