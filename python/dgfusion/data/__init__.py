@@ -1,1 +1,33 @@
-"""TODO"""
+"""The data stage: info records, readers of other projects' info files, the torch
+dataset, augmentations and training-set sampling.
+
+Heavy dependencies (the devkit, the Rust ops) load only when used.
+"""
+
+from dgfusion.data.augment import lidar_augmentation, project_points, transform_boxes, transform_points
+from dgfusion.data.config import AugmentConfig, DataConfig, VoxelConfig
+from dgfusion.data.dataset import NuScenesDataset, load_points
+from dgfusion.data.infos import create_infos, load_infos, sample_info, save_infos, validate_record
+from dgfusion.data.readers import read_legacy_infos, read_mmdet3d_infos
+from dgfusion.data.sampling import cbgs_indices, subset_indices
+
+__all__ = [
+    "AugmentConfig",
+    "DataConfig",
+    "NuScenesDataset",
+    "VoxelConfig",
+    "cbgs_indices",
+    "create_infos",
+    "lidar_augmentation",
+    "load_infos",
+    "load_points",
+    "project_points",
+    "read_legacy_infos",
+    "read_mmdet3d_infos",
+    "sample_info",
+    "save_infos",
+    "subset_indices",
+    "transform_boxes",
+    "transform_points",
+    "validate_record",
+]

@@ -22,7 +22,11 @@ class VoxelConfig:
 
 @dataclass
 class AugmentConfig:
-    """Training augmentations of the paper (applied to points, boxes and camera matrices)."""
+    """Training augmentations of the paper (applied to points, boxes and camera matrices).
+
+    ``image_resize_range`` is BEVFusion's ``resize_lim`` for 1600-px nuScenes cameras
+    and a 704-px final width; other sizes rescale it (see :mod:`dgfusion.data.augment`).
+    """
 
     flip_x: bool = True
     flip_y: bool = True
@@ -36,7 +40,14 @@ class AugmentConfig:
 
 @dataclass
 class DataConfig:
-    """What a sample holds and how the training set is drawn."""
+    """What a sample holds and how the training set is drawn.
+
+    ``num_sweeps`` counts the keyframe (10 = keyframe + 9 earlier sweeps, as BEVFusion
+    and OpenPCDet); ``close_radius``: points with ``|x| < r and |y| < r`` in their own
+    sensor frame are dropped (the ego vehicle); ``use_valid_flag``: training keeps only
+    boxes with at least one LiDAR or radar point (mmdetection3d's ``valid_flag``).
+    ``subset`` and ``cbgs`` apply to training datasets only (see :mod:`dgfusion.data.sampling`).
+    """
 
     num_sweeps: int = 10
     image_size: tuple[int, int] = (256, 704)  # (H, W) after resize and crop
@@ -44,3 +55,5 @@ class DataConfig:
     cbgs: bool = True
     subset: Literal["full", "mini", "10%", "25%"] = "full"
     num_workers: int = 4
+    close_radius: float = 1.0
+    use_valid_flag: bool = True

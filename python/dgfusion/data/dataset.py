@@ -1,0 +1,248 @@
+"""``NuScenesDataset``: info records -> :class:`dgfusion.structures.Sample`.
+
+Per item (all in numpy, then torch):
+
+1. Points: the keyframe scan plus up to ``num_sweeps - 1`` earlier sweeps (evaluation:
+   the most recent ones; training: a random choice among the stored sweeps, as
+   mmdetection3d), each with its ego points removed in its own sensor frame
+   (``|x| < r and |y| < r``, ``r = DataConfig.close_radius``), moved into the keyframe
+   LiDAR frame with ``sensor2lidar``; column 4 (ring) is replaced by the time lag in
+   seconds (0 for the keyframe); intensity is kept. A missing, truncated or empty
+   keyframe scan is an error naming the file; an empty *sweep* is skipped with a
+   warning (the sample is still right, only sparser).
+2. Boxes: labels -1 dropped; in training, with ``use_valid_flag``, boxes without
+   LiDAR or radar points dropped (mmdetection3d / BEVFusion).
+3. Training: the LiDAR augmentation (:mod:`dgfusion.data.augment`) moves points and
+   boxes; then points and boxes outside the point cloud range (BEV x/y for boxes,
+   as mmdetection3d's ``ObjectRangeFilter``) are dropped.
+4. Images: the six cameras of :data:`~dgfusion.conventions.CAMERA_NAMES` (in that
+   order) loaded with PIL as RGB, resized/cropped (and in training flipped/rotated)
+   to ``image_size``, scaled to [0, 1] and normalised with the ImageNet mean/std.
+5. Voxels: :func:`dgfusion.ops.voxelize` with ``max_voxels_train`` / ``_eval``.
+
+``meta``: ``token``, ``scene_name``, ``timestamp``, ``lidar_path``, ``lidar2ego``,
+``ego2global`` (4x4 float64), ``num_sweeps_used``, and per kept box (aligned with
+``gt_boxes``): ``hardness``, ``visibility``, ``num_lidar_pts``, ``num_radar_pts``,
+``instance_tokens``, ``ann_tokens``, ``attributes``, ``gt_names``, ``velocity_valid``,
+``box_index`` (the box's index in the info record).
+
+Randomness: item ``i`` of epoch ``e`` draws from ``numpy.random.default_rng([seed, e, i])``
+(set the epoch with :meth:`NuScenesDataset.set_epoch`), so results do not depend on
+the number of DataLoader workers. Evaluation is deterministic.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+
+from dgfusion.conventions import CAMERA_NAMES
+from dgfusion.data import augment
+from dgfusion.data.config import DataConfig, VoxelConfig
+from dgfusion.data.infos import load_infos, pad_intrinsics, validate_record
+from dgfusion.data.sampling import cbgs_indices, subset_indices
+from dgfusion.structures import Sample
+
+POINT_DIM = 5  # nuScenes .pcd.bin: x, y, z, intensity, ring (float32)
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+PER_BOX_META = ("hardness", "visibility", "num_lidar_pts", "num_radar_pts", "instance_tokens", "ann_tokens", "attributes",
+                "gt_names", "velocity_valid")  # fmt: skip
+
+
+def read_scan(path: Path, where: str = "") -> np.ndarray:
+    """A ``.pcd.bin`` file -> ``(N, 5)`` float32; errors name the file."""
+    if not path.is_file():
+        raise FileNotFoundError(f"LiDAR file {path} does not exist{where}")
+    raw = np.fromfile(path, dtype=np.float32)
+    if raw.size % POINT_DIM:
+        raise ValueError(f"LiDAR file {path} holds {raw.size} floats, not a multiple of {POINT_DIM} (truncated?){where}")
+    return raw.reshape(-1, POINT_DIM)
+
+
+def remove_close(points: np.ndarray, radius: float) -> np.ndarray:
+    """Drops points with ``|x| < radius and |y| < radius`` (the ego vehicle, in the scan's own frame)."""
+    if radius <= 0:
+        return points
+    close = (np.abs(points[:, 0]) < radius) & (np.abs(points[:, 1]) < radius)
+    return points[~close]
+
+
+def load_points(info: dict, data_root: Path, num_sweeps: int, close_radius: float, rng: np.random.Generator | None):
+    """Multi-sweep cloud ``(N, 5)`` float32 ``x, y, z, intensity, time_lag`` and the number of sweeps used."""
+    where = f" (sample {info['token']})"
+    path = data_root / info["lidar_path"]
+    key = read_scan(path, where)
+    if key.shape[0] == 0:
+        raise ValueError(f"LiDAR file {path} is an empty scan{where}")
+    key = remove_close(key, close_radius).copy()
+    key[:, 4] = 0.0
+    sweeps = info["sweeps"]
+    wanted = max(0, num_sweeps - 1)
+    if rng is None or len(sweeps) <= wanted:
+        chosen = list(range(min(wanted, len(sweeps))))
+    else:
+        chosen = sorted(rng.choice(len(sweeps), wanted, replace=False).tolist())
+    clouds, used = [key], 0
+    for k in chosen:
+        sweep = sweeps[k]
+        pts = read_scan(data_root / sweep["path"], where)
+        if pts.shape[0] == 0:
+            warnings.warn(f"skipping empty LiDAR sweep {data_root / sweep['path']}{where}", stacklevel=2)
+            continue
+        pts = augment.transform_points(remove_close(pts, close_radius), sweep["sensor2lidar"])
+        pts[:, 4] = sweep["time_lag"]
+        clouds.append(pts)
+        used += 1
+    return np.concatenate(clouds).astype(np.float32), used
+
+
+def load_image(path: Path, where: str = "") -> Image.Image:
+    """An RGB PIL image, fully decoded; ``FileNotFoundError`` / ``ValueError`` naming the file."""
+    if not path.is_file():
+        raise FileNotFoundError(f"image file {path} does not exist{where}")
+    try:
+        with Image.open(path) as img:
+            img.load()
+            return img.convert("RGB")
+    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+        raise ValueError(f"image file {path} could not be decoded: {exc}{where}") from None
+
+
+def normalise_image(image: Image.Image) -> np.ndarray:
+    """PIL RGB -> ``(3, H, W)`` float32, ImageNet-normalised."""
+    arr = np.asarray(image, dtype=np.float32) / 255.0
+    return ((arr - IMAGENET_MEAN) / IMAGENET_STD).transpose(2, 0, 1)
+
+
+def in_range_bev(xy: np.ndarray, point_cloud_range) -> np.ndarray:
+    """``(N, >=2)`` -> bool, strictly inside the BEV extent of the range (mmdetection3d's ``in_range_bev``)."""
+    x0, y0, _, x1, y1, _ = point_cloud_range
+    return (xy[:, 0] > x0) & (xy[:, 1] > y0) & (xy[:, 0] < x1) & (xy[:, 1] < y1)
+
+
+def in_range_3d(xyz: np.ndarray, point_cloud_range) -> np.ndarray:
+    x0, y0, z0, x1, y1, z1 = point_cloud_range
+    return (xyz[:, 0] > x0) & (xyz[:, 1] > y0) & (xyz[:, 2] > z0) & (xyz[:, 0] < x1) & (xyz[:, 1] < y1) & (xyz[:, 2] < z1)
+
+
+class NuScenesDataset(torch.utils.data.Dataset):
+    """Info records (or an info file path) -> :class:`Sample` (see the module docstring).
+
+    ``training``: augmentations, random sweep choice, ``data.subset`` and ``data.cbgs``
+    (``self.indices`` is then the CBGS list into ``self.infos``); otherwise every record
+    once, in order.
+    """
+
+    def __init__(
+        self,
+        infos: list[dict[str, Any]] | str | Path,
+        data_root: str | Path,
+        data: DataConfig,
+        voxel: VoxelConfig,
+        training: bool,
+        seed: int = 0,
+    ) -> None:
+        records = load_infos(infos) if isinstance(infos, (str, Path)) else list(infos)
+        if not records:
+            raise ValueError("infos: no records")
+        for i, record in enumerate(records):
+            validate_record(record, f"infos[{i}]")
+        if data.num_sweeps < 1:
+            raise ValueError(f"data.num_sweeps: expected >= 1 (the keyframe counts), got {data.num_sweeps}")
+        if training:
+            records = [records[i] for i in subset_indices(records, data.subset)]
+        self.infos = records
+        self.indices = cbgs_indices(records, seed, data.use_valid_flag) if training and data.cbgs else np.arange(len(records))
+        self.data_root = Path(data_root)
+        self.data = data
+        self.voxel = voxel
+        self.training = training
+        self.seed = seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return int(len(self.indices))
+
+    def set_epoch(self, epoch: int) -> None:
+        """Changes the augmentation draws (call before each epoch, in every process)."""
+        self.epoch = int(epoch)
+
+    def __getitem__(self, index: int) -> Sample:
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        info = self.infos[int(self.indices[index])]
+        rng = np.random.default_rng([self.seed, self.epoch, index]) if self.training else None
+        where = f" (sample {info['token']})"
+        pcr = tuple(float(v) for v in self.voxel.point_cloud_range)
+
+        points, used = load_points(info, self.data_root, self.data.num_sweeps, self.data.close_radius, rng)
+        keep = np.asarray(info["gt_labels"]) >= 0
+        if self.training and self.data.use_valid_flag:
+            keep &= np.asarray(info["valid_flag"], dtype=bool)
+        box_index = np.flatnonzero(keep)
+        boxes = np.asarray(info["gt_boxes"], dtype=np.float32)[box_index]
+
+        lidar_aug = augment.sample_lidar_augmentation(rng, self.data.augment) if rng is not None else np.eye(4)
+        points = augment.transform_points(points, lidar_aug)
+        boxes = augment.transform_boxes(boxes, lidar_aug)
+        points = points[in_range_3d(points, pcr)]
+        inside = in_range_bev(boxes, pcr)
+        boxes, box_index = boxes[inside], box_index[inside]
+
+        images, intrinsics, cam2lidar, lidar2image, img_aug = [], [], [], [], []
+        for name in CAMERA_NAMES:
+            cam = info["cams"].get(name)
+            if cam is None:
+                raise ValueError(f"camera {name} missing from the info record{where}")
+            image = load_image(self.data_root / cam["path"], where)
+            params = augment.sample_image_augmentation(image.size, tuple(self.data.image_size), self.data.augment, rng)
+            images.append(normalise_image(augment.apply_image_augmentation(image, params)))
+            img_aug.append(augment.image_aug_matrix(params))
+            intrinsics.append(pad_intrinsics(cam["intrinsics"]))
+            cam2lidar.append(cam["camera2lidar"])
+            lidar2image.append(cam["lidar2image"])
+
+        from dgfusion.ops import voxelize  # the Rust op, imported here so workers load it lazily
+
+        max_voxels = self.voxel.max_voxels_train if self.training else self.voxel.max_voxels_eval
+        voxels, coords, num_points = voxelize(
+            points, self.voxel.voxel_size, pcr, self.voxel.max_points_per_voxel, max_voxels
+        )
+        meta = {
+            "token": info["token"],
+            "scene_name": info["scene_name"],
+            "timestamp": info["timestamp"],
+            "lidar_path": info["lidar_path"],
+            "lidar2ego": np.asarray(info["lidar2ego"], dtype=np.float64),
+            "ego2global": np.asarray(info["ego2global"], dtype=np.float64),
+            "num_sweeps_used": used,
+            "box_index": box_index,
+        }
+        for key in PER_BOX_META:
+            values = info[key]
+            meta[key] = np.asarray(values)[box_index] if isinstance(values, np.ndarray) else [values[i] for i in box_index]
+
+        def f32(a):
+            return torch.from_numpy(np.ascontiguousarray(np.asarray(a, dtype=np.float32)))
+
+        return Sample(
+            points=f32(points),
+            voxels=torch.as_tensor(voxels, dtype=torch.float32),
+            voxel_coords=torch.as_tensor(coords, dtype=torch.int32),
+            voxel_num_points=torch.as_tensor(num_points, dtype=torch.int32),
+            images=f32(np.stack(images)),
+            camera_intrinsics=f32(np.stack(intrinsics)),
+            camera2lidar=f32(np.stack(cam2lidar)),
+            lidar2image=f32(np.stack(lidar2image)),
+            img_aug_matrix=f32(np.stack(img_aug)),
+            lidar_aug_matrix=f32(lidar_aug),
+            gt_boxes=f32(boxes.reshape(-1, 9)),
+            gt_labels=torch.as_tensor(np.asarray(info["gt_labels"], dtype=np.int64)[box_index]),
+            meta=meta,
+        )

@@ -1,0 +1,445 @@
+"""Info records: one plain dict per keyframe, read once from a nuScenes root and reused.
+
+``dgfusion create-infos --data-root D --version V --split S --out F`` writes them;
+:func:`load_infos` reads them back (and also reads mmdetection3d v1.x and legacy
+info files, see :mod:`dgfusion.data.readers`, which return the same records).
+
+Record schema (every reader returns exactly these keys; ``M`` = number of boxes)
+---------------------------------------------------------------------------------
+``token``            str, the sample token.
+``scene_name``       str (``""`` when the source does not say).
+``timestamp``        float, keyframe LiDAR time in seconds.
+``lidar_token``      str, LIDAR_TOP sample_data token (``""`` when unknown).
+``lidar_path``       str, path of the keyframe ``.pcd.bin`` relative to the data root
+                     (float32 x5: x, y, z, intensity, ring).
+``lidar2ego``        (4, 4) float64, LiDAR -> ego at the keyframe.
+``ego2global``       (4, 4) float64, ego -> global at the keyframe LiDAR time.
+``sweeps``           list, most recent first, of dicts: ``path`` (relative),
+                     ``sensor2lidar`` (4, 4) float64 (sweep LiDAR frame -> keyframe
+                     LiDAR frame, through the global frame), ``time_lag`` float seconds
+                     (keyframe time - sweep time, >= 0). Up to ``max_sweeps`` (10) earlier
+                     LIDAR_TOP frames (keyframes and intermediate sweeps alike).
+``cams``             dict ``{CAM_NAME: {...}}`` for the cameras present among
+                     :data:`dgfusion.conventions.CAMERA_NAMES`: ``path`` (relative),
+                     ``intrinsics`` (3, 3) float64, ``camera2lidar`` (4, 4) float64
+                     (camera -> keyframe LiDAR, through the global frame, so ego motion
+                     between the camera and LiDAR times is compensated as in BEVFusion),
+                     ``lidar2image`` (4, 4) float64 ``= K_4x4 @ inv(camera2lidar)``
+                     (homogeneous ``(u d, v d, d, 1)``), ``timestamp`` float seconds,
+                     ``sample_data_token`` str.
+``gt_boxes``         (M, 9) float32 ``(x, y, z, dx, dy, dz, yaw, vx, vy)`` in the keyframe
+                     LiDAR frame: z at the box centre, ``dx`` = nuScenes length (along the
+                     heading), ``dy`` = width, yaw CCW from +x wrapped to [-pi, pi),
+                     velocity (m/s) rotated into the LiDAR frame; a velocity the source
+                     cannot estimate (a single annotation, NaN in the devkit) is stored as 0
+                     with ``velocity_valid`` False.
+``velocity_valid``   (M,) bool.
+``gt_labels``        (M,) int64, index into :data:`~dgfusion.conventions.CLASS_NAMES`,
+                     -1 for a category outside the 10 detection classes.
+``gt_names``         list[str] (M): the detection class name, else the source's
+                     category name (``"other"`` when the source only says "not one of
+                     the 10").
+``num_lidar_pts``    (M,) int64 (-1 when the source does not know).
+``num_radar_pts``    (M,) int64 (-1 when unknown).
+``valid_flag``       (M,) bool: ``num_lidar_pts + num_radar_pts > 0`` (mmdetection3d's
+                     ``valid_flag``; taken from the file when it has one).
+``visibility``       (M,) int64, the nuScenes visibility level 1-4 (0-40 %, 40-60 %,
+                     60-80 %, 80-100 %), 0 when unknown.
+``attributes``       list[str] (M): the annotation's attribute names joined by ``","``
+                     (``""`` when none).
+``instance_tokens``  list[str] (M) (``""`` when unknown).
+``ann_tokens``       list[str] (M), sample_annotation tokens (``""`` when unknown).
+``hardness``         list[str] (M): ``"lidar_hard"``, ``"camera_hard"`` or ``"easy"`` from
+                     the synthetic generator's ``dgfusion_hardness`` field, else
+                     ``"unknown"``.
+
+Every array is numpy; a record pickles as is. Files written here are a pickle of
+``{"metadata": {"format": "dgfusion-infos", "schema": 1, "version", "split",
+"data_root_name"}, "infos": [record, ...]}``.
+
+Splits: ``train``/``val``/``test``/``mini_train``/``mini_val`` from
+``nuscenes.utils.splits`` (for ``v1.0-mini``, ``train``/``val`` mean the mini
+splits, as mmdetection3d does), ``all`` (every scene of the version), or, when the
+data root holds the synthetic generator's split file, the scene lists named there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pickle
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dgfusion.conventions import CAMERA_NAMES, CLASS_NAMES, CLASS_TO_LABEL
+
+INFO_FORMAT = "dgfusion-infos"
+INFO_SCHEMA = 1
+LIDAR_CHANNEL = "LIDAR_TOP"
+HARDNESS_VALUES = ("lidar_hard", "camera_hard", "easy", "unknown")
+SPLIT_FILE_NAMES = ("splits.json",)
+
+RECORD_KEYS = (
+    "token", "scene_name", "timestamp", "lidar_token", "lidar_path", "lidar2ego", "ego2global",
+    "sweeps", "cams", "gt_boxes", "velocity_valid", "gt_labels", "gt_names", "num_lidar_pts",
+    "num_radar_pts", "valid_flag", "visibility", "attributes", "instance_tokens", "ann_tokens",
+    "hardness",
+)  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def pose_matrix(translation, rotation_wxyz) -> np.ndarray:
+    """``(3,)`` translation and ``(4,)`` quaternion ``(w, x, y, z)`` -> ``(4, 4)`` float64."""
+    from pyquaternion import Quaternion
+
+    m = np.eye(4)
+    m[:3, :3] = Quaternion(np.asarray(rotation_wxyz, dtype=np.float64)).rotation_matrix
+    m[:3, 3] = np.asarray(translation, dtype=np.float64)
+    return m
+
+
+def wrap_angle(angle):
+    """Wraps radians to [-pi, pi)."""
+    return (np.asarray(angle, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def pad_intrinsics(intrinsics) -> np.ndarray:
+    """``(3, 3)`` camera matrix -> ``(4, 4)`` float64 with ``[3, 3] = 1``."""
+    k = np.eye(4)
+    k[:3, :3] = np.asarray(intrinsics, dtype=np.float64)
+    return k
+
+
+def lidar_to_image(intrinsics, camera2lidar) -> np.ndarray:
+    """``K_4x4 @ inv(camera2lidar)``: LiDAR ``(x, y, z, 1)`` -> ``(u d, v d, d, 1)``."""
+    return pad_intrinsics(intrinsics) @ np.linalg.inv(np.asarray(camera2lidar, dtype=np.float64))
+
+
+def detection_label(category_name: str) -> tuple[int, str]:
+    """A nuScenes (or Lyft-style short) category name -> ``(label, gt_name)``.
+
+    nuScenes names map through the devkit's ``category_to_detection_name``; a name that
+    already is one of the 10 classes (Lyft: ``car``, ``truck``, ...) keeps it; anything
+    else is ``-1`` with the category name kept.
+    """
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
+    name = category_to_detection_name(category_name) or (category_name if category_name in CLASS_TO_LABEL else None)
+    if name is None:
+        return -1, category_name
+    return CLASS_TO_LABEL[name], name
+
+
+# ----------------------------------------------------------------------------- devkit
+
+
+def _get(nusc, table: str, token: str, referrer: str) -> dict:
+    """``nusc.get`` with an error that names the missing token and who referenced it."""
+    try:
+        return nusc.get(table, token)
+    except KeyError:
+        raise ValueError(f"nuScenes table '{table}' has no token {token!r} (referenced by {referrer})") from None
+
+
+def open_nuscenes(data_root: str | Path, version: str):
+    """``NuScenes(version, data_root)`` with clear errors for a missing or inconsistent root."""
+    from nuscenes.nuscenes import NuScenes
+
+    root = Path(data_root)
+    if not (root / version).is_dir():
+        raise FileNotFoundError(f"data_root: no table folder {root / version} (version {version!r})")
+    try:
+        return NuScenes(version=version, dataroot=str(root), verbose=False)
+    except KeyError as exc:
+        raise ValueError(
+            f"nuScenes tables in {root / version} reference a token that does not exist: {exc.args[0]!r}"
+        ) from None
+    except AssertionError as exc:  # the devkit asserts on missing table files
+        raise ValueError(f"nuScenes tables in {root / version}: {exc}") from None
+
+
+def find_split_file(data_root: str | Path) -> Path | None:
+    """The synthetic generator's split file in ``data_root``, if any."""
+    for name in SPLIT_FILE_NAMES:
+        path = Path(data_root) / name
+        if path.is_file():
+            return path
+    return None
+
+
+def split_scenes(data_root: str | Path, version: str, split: str, all_scene_names: list[str]) -> list[str]:
+    """Scene names of ``split`` (see the module docstring for the rules)."""
+    if split == "all":
+        return list(all_scene_names)
+    split_file = find_split_file(data_root)
+    if split_file is not None:
+        try:
+            table = json.loads(split_file.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"split file {split_file} is not valid JSON: {exc}") from None
+        table = table.get("splits", table) if isinstance(table, dict) else table
+        if not isinstance(table, dict) or split not in table:
+            keys = sorted(table) if isinstance(table, dict) else []
+            raise ValueError(f"split: {split!r} is not in split file {split_file} (has {keys})")
+        return list(table[split])
+    from nuscenes.utils.splits import create_splits_scenes
+
+    scenes = create_splits_scenes()
+    if version.endswith("mini") and split in ("train", "val"):
+        split = f"mini_{split}"
+    if split not in scenes:
+        raise ValueError(f"split: unknown split {split!r}; expected one of {sorted(scenes) + ['all']}")
+    return scenes[split]
+
+
+def create_infos(
+    data_root: str | Path,
+    version: str,
+    split: str = "train",
+    out_path: str | Path | None = None,
+    max_sweeps: int = 10,
+    check_files: bool = True,
+) -> list[dict[str, Any]]:
+    """Reads a nuScenes root with the devkit and returns (and optionally writes) info records.
+
+    One record per keyframe of the split's scenes, scenes in table order and samples in
+    time order. ``check_files``: every referenced sensor file must exist (else
+    ``FileNotFoundError`` naming the first missing one and the count).
+    """
+    if max_sweeps < 0:
+        raise ValueError(f"max_sweeps: expected >= 0, got {max_sweeps}")
+    nusc = open_nuscenes(data_root, version)
+    wanted = set(split_scenes(data_root, version, split, [s["name"] for s in nusc.scene]))
+    infos = []
+    for scene in nusc.scene:
+        if scene["name"] not in wanted:
+            continue
+        token = scene["first_sample_token"]
+        while token:
+            sample = _get(nusc, "sample", token, f"scene {scene['name']}")
+            infos.append(sample_info(nusc, sample, scene["name"], max_sweeps))
+            token = sample["next"]
+    if not infos:
+        raise ValueError(f"split {split!r} of {version} in {data_root} has no samples (wanted scenes: {sorted(wanted)})")
+    if check_files:
+        check_sensor_files(infos, data_root)
+    if out_path is not None:
+        save_infos(infos, out_path, {"version": version, "split": split, "data_root_name": Path(data_root).name})
+    return infos
+
+
+def sample_info(nusc, sample: dict, scene_name: str, max_sweeps: int = 10) -> dict[str, Any]:
+    """One info record (schema in the module docstring) for a devkit ``sample`` record."""
+    where = f"sample {sample['token']}"
+    if LIDAR_CHANNEL not in sample["data"]:
+        raise ValueError(f"{where} has no {LIDAR_CHANNEL} sample_data")
+    lidar_sd = _get(nusc, "sample_data", sample["data"][LIDAR_CHANNEL], where)
+    lidar2ego, ego2global = _sensor_poses(nusc, lidar_sd)
+    global2lidar = np.linalg.inv(ego2global @ lidar2ego)
+    key_time = lidar_sd["timestamp"] * 1e-6
+
+    sweeps = []
+    prev = lidar_sd["prev"]
+    while prev and len(sweeps) < max_sweeps:
+        sd = _get(nusc, "sample_data", prev, f"sample_data {lidar_sd['token']} field 'prev'")
+        l2e, e2g = _sensor_poses(nusc, sd)
+        sweeps.append(
+            {"path": sd["filename"], "sensor2lidar": global2lidar @ e2g @ l2e, "time_lag": key_time - sd["timestamp"] * 1e-6}
+        )
+        lidar_sd, prev = sd, sd["prev"]
+
+    cams = {}
+    for name in CAMERA_NAMES:
+        if name not in sample["data"]:
+            continue
+        sd = _get(nusc, "sample_data", sample["data"][name], where)
+        c2e, e2g = _sensor_poses(nusc, sd)
+        camera2lidar = global2lidar @ e2g @ c2e
+        intrinsics = np.asarray(_get(nusc, "calibrated_sensor", sd["calibrated_sensor_token"], where)["camera_intrinsic"])
+        if intrinsics.shape != (3, 3):
+            raise ValueError(f"sample_data {sd['token']} ({name}): camera_intrinsic has shape {intrinsics.shape}, expected (3, 3)")
+        cams[name] = {
+            "path": sd["filename"],
+            "intrinsics": intrinsics.astype(np.float64),
+            "camera2lidar": camera2lidar,
+            "lidar2image": lidar_to_image(intrinsics, camera2lidar),
+            "timestamp": sd["timestamp"] * 1e-6,
+            "sample_data_token": sd["token"],
+        }
+
+    anns = [_get(nusc, "sample_annotation", t, where) for t in sample["anns"]]
+    record = {
+        "token": sample["token"],
+        "scene_name": scene_name,
+        "timestamp": key_time,
+        "lidar_token": sample["data"][LIDAR_CHANNEL],
+        "lidar_path": _get(nusc, "sample_data", sample["data"][LIDAR_CHANNEL], where)["filename"],
+        "lidar2ego": lidar2ego,
+        "ego2global": ego2global,
+        "sweeps": sweeps,
+        "cams": cams,
+    }
+    record.update(_annotation_fields(nusc, anns, global2lidar))
+    return record
+
+
+def _sensor_poses(nusc, sd: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(sensor2ego, ego2global) 4x4 of one sample_data record."""
+    cs = _get(nusc, "calibrated_sensor", sd["calibrated_sensor_token"], f"sample_data {sd['token']}")
+    pose = _get(nusc, "ego_pose", sd["ego_pose_token"], f"sample_data {sd['token']}")
+    return pose_matrix(cs["translation"], cs["rotation"]), pose_matrix(pose["translation"], pose["rotation"])
+
+
+def _annotation_fields(nusc, anns: list[dict], global2lidar: np.ndarray) -> dict[str, Any]:
+    """The per-box fields of a record from devkit sample_annotation records."""
+    m = len(anns)
+    boxes = np.zeros((m, 9), dtype=np.float64)
+    velocity_valid = np.zeros(m, dtype=bool)
+    labels, names, attributes, visibility, hardness = [], [], [], [], []
+    rot = global2lidar[:3, :3]
+    for i, ann in enumerate(anns):
+        where = f"sample_annotation {ann['token']}"
+        size = np.asarray(ann["size"], dtype=np.float64)  # (w, l, h)
+        if size.shape != (3,) or not np.all(np.isfinite(size)) or np.any(size <= 0):
+            raise ValueError(f"{where}: box size {ann['size']} must be three positive numbers (w, l, h)")
+        centre = global2lidar @ np.append(np.asarray(ann["translation"], dtype=np.float64), 1.0)
+        heading = rot @ pose_matrix(np.zeros(3), ann["rotation"])[:3, 0]
+        for ref in ("prev", "next"):  # box_velocity would raise a bare KeyError on a dangling link
+            if ann[ref]:
+                _get(nusc, "sample_annotation", ann[ref], f"{where} field '{ref}'")
+        velocity = rot @ nusc.box_velocity(ann["token"])
+        velocity_valid[i] = bool(np.all(np.isfinite(velocity[:2])))
+        boxes[i, :3] = centre[:3]
+        boxes[i, 3:6] = size[[1, 0, 2]]
+        boxes[i, 6] = math.atan2(heading[1], heading[0])
+        boxes[i, 7:9] = velocity[:2] if velocity_valid[i] else 0.0
+        category = _get(nusc, "instance", ann["instance_token"], where)["category_token"]
+        label, name = detection_label(_get(nusc, "category", category, f"instance {ann['instance_token']}")["name"])
+        labels.append(label)
+        names.append(name)
+        attributes.append(",".join(_get(nusc, "attribute", t, where)["name"] for t in ann["attribute_tokens"]))
+        vis = ann.get("visibility_token", "")
+        visibility.append(int(_get(nusc, "visibility", vis, where)["token"]) if vis else 0)
+        hard = ann.get("dgfusion_hardness", "unknown")
+        if hard not in HARDNESS_VALUES:
+            raise ValueError(f"{where}: dgfusion_hardness {hard!r} is not one of {HARDNESS_VALUES}")
+        hardness.append(hard)
+    boxes[:, 6] = wrap_angle(boxes[:, 6])
+    num_lidar = np.array([a.get("num_lidar_pts", -1) for a in anns], dtype=np.int64)
+    num_radar = np.array([a.get("num_radar_pts", -1) for a in anns], dtype=np.int64)
+    return {
+        "gt_boxes": boxes.astype(np.float32),
+        "velocity_valid": velocity_valid,
+        "gt_labels": np.array(labels, dtype=np.int64),
+        "gt_names": names,
+        "num_lidar_pts": num_lidar,
+        "num_radar_pts": num_radar,
+        "valid_flag": (np.maximum(num_lidar, 0) + np.maximum(num_radar, 0)) > 0,
+        "visibility": np.array(visibility, dtype=np.int64),
+        "attributes": attributes,
+        "instance_tokens": [a["instance_token"] for a in anns],
+        "ann_tokens": [a["token"] for a in anns],
+        "hardness": hardness,
+    }
+
+
+def check_sensor_files(infos: list[dict], data_root: str | Path) -> None:
+    """Raises ``FileNotFoundError`` naming the first missing LiDAR, sweep or camera file."""
+    root = Path(data_root)
+    missing = [
+        (info["token"], rel)
+        for info in infos
+        for rel in [info["lidar_path"], *(s["path"] for s in info["sweeps"]), *(c["path"] for c in info["cams"].values())]
+        if not (root / rel).is_file()
+    ]
+    if missing:
+        token, rel = missing[0]
+        raise FileNotFoundError(
+            f"sensor file {root / rel} (sample {token}) does not exist; {len(missing)} referenced file(s) are missing "
+            f"under {root} (pass check_files=False / --no-check-files to write the infos anyway)"
+        )
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def validate_record(record: dict, where: str = "info record") -> None:
+    """Checks one record's keys and per-box array lengths and sizes; ``ValueError`` naming the sample."""
+    missing = [k for k in RECORD_KEYS if k not in record]
+    if missing:
+        raise ValueError(f"{where}: missing fields {missing}")
+    where = f"{where} (sample {record['token']})"
+    boxes = np.asarray(record["gt_boxes"])
+    if boxes.ndim != 2 or boxes.shape[1] != 9:
+        raise ValueError(f"{where}: gt_boxes has shape {boxes.shape}, expected (M, 9)")
+    m = boxes.shape[0]
+    for key in ("gt_labels", "gt_names", "num_lidar_pts", "num_radar_pts", "valid_flag", "visibility", "attributes",
+                "instance_tokens", "ann_tokens", "hardness", "velocity_valid"):  # fmt: skip
+        if len(record[key]) != m:
+            raise ValueError(f"{where}: {key} has {len(record[key])} entries for {m} boxes")
+    bad = np.flatnonzero(~np.all(np.isfinite(boxes[:, :7]), axis=1) | np.any(boxes[:, 3:6] <= 0, axis=1))
+    if bad.size:
+        raise ValueError(f"{where}: box {int(bad[0])} has a non-positive or non-finite size or centre: {boxes[bad[0], :7]}")
+
+
+def save_infos(infos: list[dict], out_path: str | Path, metadata: dict | None = None) -> Path:
+    """Writes records as a dgfusion info pickle; returns the path."""
+    for i, record in enumerate(infos):
+        validate_record(record, f"infos[{i}]")
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"format": INFO_FORMAT, "schema": INFO_SCHEMA, "class_names": CLASS_NAMES, **(metadata or {})}
+    with out.open("wb") as f:
+        pickle.dump({"metadata": meta, "infos": infos}, f, protocol=pickle.HIGHEST_PROTOCOL)
+    return out
+
+
+def load_infos(path: str | Path) -> list[dict[str, Any]]:
+    """Reads an info file: ours, mmdetection3d v1.x (``data_list``) or legacy (``infos``).
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the file
+    when it is not a pickle or has none of the known layouts.
+    """
+    from dgfusion.data import readers
+
+    content = readers.read_pickle(path)
+    if isinstance(content, dict) and "data_list" in content:
+        return readers.read_mmdet3d_infos(path)
+    if isinstance(content, dict) and isinstance(content.get("infos"), list):
+        if content.get("metadata", {}).get("format") != INFO_FORMAT:
+            return readers.read_legacy_infos(path)
+        schema = content["metadata"].get("schema")
+        if schema != INFO_SCHEMA:
+            raise ValueError(f"info file {path}: schema {schema}, this dgfusion reads schema {INFO_SCHEMA}")
+        for i, record in enumerate(content["infos"]):
+            validate_record(record, f"info file {path}, infos[{i}]")
+        return content["infos"]
+    kind = type(content).__name__ + (f" with keys {sorted(content)[:8]}" if isinstance(content, dict) else "")
+    raise ValueError(f"info file {path}: expected a dict with 'infos' or 'data_list', got a {kind}")
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data-root", required=True, help="nuScenes root (holds VERSION/, samples/, sweeps/)")
+    parser.add_argument("--version", required=True, help="table folder, e.g. v1.0-mini or v1.0-trainval")
+    parser.add_argument("--split", default="train", help="train, val, test, mini_train, mini_val, all, or a split-file key")
+    parser.add_argument("--out", required=True, help="output info file (.pkl)")
+    parser.add_argument("--max-sweeps", type=int, default=10, help="earlier LiDAR frames stored per keyframe")
+    parser.add_argument("--no-check-files", action="store_true", help="do not require the sensor files to exist")
+
+
+def run(args: argparse.Namespace) -> int:
+    infos = create_infos(
+        args.data_root, args.version, args.split, args.out, max_sweeps=args.max_sweeps, check_files=not args.no_check_files
+    )
+    boxes = sum(len(r["gt_boxes"]) for r in infos)
+    print(f"wrote {len(infos)} info records ({boxes} boxes) of {args.version}/{args.split} to {args.out}")
+    return 0

@@ -1,0 +1,366 @@
+"""Readers for info files made by other projects; each returns our info records.
+
+The record schema is in :mod:`dgfusion.data.infos`. Fields a source does not carry
+get these defaults: ``scene_name`` / ``lidar_token`` / tokens ``""``, ``visibility`` 0,
+``attributes`` ``""``, ``hardness`` ``"unknown"``, ``num_*_pts`` -1, ``sweeps`` ``[]``,
+velocity 0 with ``velocity_valid`` False where the file has NaN. Every instance of the
+file is kept, in its order.
+
+Paths: a path that contains a ``samples/`` or ``sweeps/`` folder is cut to start
+there (legacy files store ``./data/nuscenes/samples/...``); a bare file name (the
+mmdetection3d v1.x style) gets the folder of its sensor from ``data_prefix`` (the
+mmdetection3d default is :data:`MMDET3D_NUSCENES_PREFIX`; ``None`` keeps bare names,
+i.e. files lie directly in the data root).
+"""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+from pathlib import Path, PurePosixPath
+from typing import Any, Literal
+
+import numpy as np
+
+from dgfusion.conventions import CAMERA_NAMES, CLASS_TO_LABEL
+from dgfusion.data.infos import lidar_to_image, pose_matrix, validate_record, wrap_angle
+
+# mmdetection3d's NuScenesDataset class order (label index -> name) when a file has no metainfo.
+MMDET3D_NUSCENES_CLASSES = (
+    "car", "truck", "trailer", "bus", "construction_vehicle",
+    "bicycle", "motorcycle", "pedestrian", "traffic_cone", "barrier",
+)  # fmt: skip
+MMDET3D_NUSCENES_PREFIX: dict[str, str] = {
+    "pts": "samples/LIDAR_TOP",
+    "sweeps": "sweeps/LIDAR_TOP",
+    **{cam: f"samples/{cam}" for cam in CAMERA_NAMES},
+}
+
+BoxOrder = Literal["auto", "lwh", "legacy"]
+
+
+def read_pickle(path: str | Path) -> Any:
+    """Unpickles ``path``; ``FileNotFoundError`` / ``ValueError`` naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"info file {path} does not exist")
+    try:
+        with path.open("rb") as f:
+            return pickle.load(f)
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ValueError) as exc:
+        raise ValueError(f"info file {path} is not a readable pickle: {type(exc).__name__}: {exc}") from None
+
+
+def legacy_to_boxes(legacy: np.ndarray) -> np.ndarray:
+    """SECOND / mmdet3d v0.x ``(N, 7)`` ``[x, y, z, w, l, h, -yaw - pi/2]`` -> ours ``(N, 7)``.
+
+    ``dx = l``, ``dy = w``, ``yaw = -r - pi/2`` wrapped to [-pi, pi).
+    """
+    legacy = np.asarray(legacy, dtype=np.float64).reshape(-1, 7)
+    out = legacy.copy()
+    out[:, 3], out[:, 4] = legacy[:, 4], legacy[:, 3]
+    out[:, 6] = wrap_angle(-legacy[:, 6] - np.pi / 2)
+    return out
+
+
+VEHICLE_CLASSES = ("car", "truck", "bus", "trailer", "construction_vehicle")
+
+
+def guess_box_order(boxes: np.ndarray, names: list[str], min_gap: float = 0.5) -> Literal["lwh", "legacy"]:
+    """Which order the footprint sizes (columns 3-4) of ``(N, >=5)`` ``boxes`` are in.
+
+    Vehicles are longer than wide, so among the boxes named one of
+    :data:`VEHICLE_CLASSES` whose two footprint sides differ by more than ``min_gap``
+    metres, a majority with column 3 > column 4 means ``(l, w)`` (mmdetection3d v1.x),
+    otherwise ``(w, l)`` (the legacy SECOND numbers that some v1.x files still carry).
+    A majority vote survives a few wrong labels; other classes are no evidence (a
+    nuScenes barrier is wider than long). No vehicle at all: ``"lwh"``.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64)
+    if boxes.ndim != 2 or boxes.shape[1] < 5 or len(names) != boxes.shape[0]:
+        raise ValueError(f"boxes: expected (N, >=5) with N names, got shape {boxes.shape} and {len(names)} names")
+    gap = boxes[:, 3] - boxes[:, 4]
+    evidence = np.isin(np.asarray(names, dtype=object), VEHICLE_CLASSES) & (np.abs(gap) > min_gap)
+    if not evidence.any():
+        return "lwh"
+    return "lwh" if np.mean(gap[evidence] > 0) >= 0.5 else "legacy"
+
+
+def relative_path(path: str, prefix: str | None = None) -> str:
+    """A file path as stored in our records (see the module docstring)."""
+    parts = PurePosixPath(str(path).replace("\\", "/")).parts
+    for anchor in ("samples", "sweeps"):
+        if anchor in parts:
+            return str(PurePosixPath(*parts[parts.index(anchor) :]))
+    if len(parts) == 1 and prefix:
+        return f"{prefix.rstrip('/')}/{parts[0]}"
+    return str(PurePosixPath(*parts)) if parts else ""
+
+
+def _velocity(values, m: int) -> tuple[np.ndarray, np.ndarray]:
+    v = np.asarray(values, dtype=np.float64).reshape(m, -1)[:, :2] if m else np.zeros((0, 2))
+    valid = np.all(np.isfinite(v), axis=1)
+    return np.where(valid[:, None], v, 0.0), valid
+
+
+def _finish(record: dict, boxes7: np.ndarray, velocity: np.ndarray, velocity_valid: np.ndarray, where: str) -> dict:
+    """Fills the 9-dim boxes and per-box defaults, validates the record."""
+    m = boxes7.shape[0]
+    boxes = np.zeros((m, 9), dtype=np.float64)
+    boxes[:, :7] = boxes7
+    boxes[:, 6] = wrap_angle(boxes[:, 6])
+    boxes[:, 7:9] = velocity
+    record["gt_boxes"] = boxes.astype(np.float32)
+    record["velocity_valid"] = velocity_valid
+    defaults = {
+        "visibility": np.zeros(m, dtype=np.int64),
+        "attributes": [""] * m,
+        "instance_tokens": [""] * m,
+        "ann_tokens": [""] * m,
+        "hardness": ["unknown"] * m,
+    }
+    for key, value in defaults.items():
+        record.setdefault(key, value)
+    validate_record(record, where)
+    return record
+
+
+def _labels_to_ours(labels, id_to_name: dict[int, str]) -> tuple[np.ndarray, list[str]]:
+    ours, names = [], []
+    for label in np.asarray(labels, dtype=np.int64).reshape(-1):
+        name = id_to_name.get(int(label))
+        ours.append(CLASS_TO_LABEL.get(name, -1) if name is not None else -1)
+        names.append(name if name is not None else "other")
+    return np.array(ours, dtype=np.int64), names
+
+
+def _mmdet3d_classes(metainfo: dict) -> dict[int, str]:
+    if "categories" in metainfo:
+        return {int(i): name for name, i in metainfo["categories"].items()}
+    classes = metainfo.get("classes", metainfo.get("CLASSES", MMDET3D_NUSCENES_CLASSES))
+    return dict(enumerate(classes))
+
+
+def read_mmdet3d_infos(
+    path: str | Path, box_order: BoxOrder = "auto", data_prefix: dict[str, str] | None = None
+) -> list[dict[str, Any]]:
+    """Reads an mmdetection3d v1.x info pickle (``metainfo`` + ``data_list``).
+
+    ``bbox_3d`` is ``[x, y, z, l, w, h, yaw]`` in the LiDAR frame, z at the box centre
+    (mmdetection3d shifts to the bottom only when it builds its box objects);
+    ``bbox_label_3d`` indexes the file's ``metainfo`` classes and is mapped to ours by
+    name. ``box_order="auto"`` detects files that still hold the legacy SECOND numbers
+    (see :func:`guess_box_order`) and warns when it converts them; ``"lwh"`` / ``"legacy"``
+    force one reading. ``data_prefix`` maps ``pts`` / ``sweeps`` / camera names to the
+    folders of bare file names.
+    """
+    if box_order not in ("auto", "lwh", "legacy"):
+        raise ValueError(f"box_order: expected 'auto', 'lwh' or 'legacy', got {box_order!r}")
+    content = read_pickle(path)
+    if not isinstance(content, dict) or not isinstance(content.get("data_list"), list):
+        raise ValueError(f"info file {path}: not an mmdetection3d v1.x file (no 'data_list' list)")
+    prefix = data_prefix or {}
+    id_to_name = _mmdet3d_classes(content.get("metainfo", {}) or {})
+    raw = content["data_list"]
+    all_boxes = [np.asarray([inst["bbox_3d"] for inst in r.get("instances", [])], dtype=np.float64).reshape(-1, 7) for r in raw]
+    order = box_order
+    if order == "auto":
+        names = [id_to_name.get(int(inst["bbox_label_3d"]), "") for r in raw for inst in r.get("instances", [])]
+        order = guess_box_order(np.concatenate(all_boxes) if all_boxes else np.zeros((0, 7)), names)
+        if order == "legacy":
+            warnings.warn(
+                f"{path}: bbox_3d sizes are in (w, l) order, i.e. the legacy SECOND convention "
+                "[x, y, z, w, l, h, -yaw - pi/2]; converting them (pass box_order='lwh' to read them as is)",
+                stacklevel=2,
+            )
+    lidar2cam_fixed = _lidar2cam_translation_is_negated(raw)
+    if lidar2cam_fixed:
+        warnings.warn(
+            f"{path}: lidar2cam translations are the negated camera positions (an old converter's bug: "
+            "cam2ego disagrees with them); using camera2lidar = [R^T | -t]",
+            stacklevel=2,
+        )
+    records = []
+    for i, (r, boxes7) in enumerate(zip(raw, all_boxes)):
+        where = f"info file {path}, data_list[{i}]"
+        lidar = r.get("lidar_points", {})
+        if "lidar_path" not in lidar:
+            raise ValueError(f"{where}: no lidar_points.lidar_path")
+        key_time = float(r.get("timestamp", 0.0))
+        lidar2ego = np.asarray(lidar.get("lidar2ego", np.eye(4)), dtype=np.float64)
+        ego2global = np.asarray(r.get("ego2global", np.eye(4)), dtype=np.float64)
+        sweeps = [
+            {
+                "path": relative_path(sw["lidar_points"]["lidar_path"], prefix.get("sweeps")),
+                "sensor2lidar": _sweep_to_lidar(sw, lidar2ego, ego2global, where),
+                "time_lag": key_time - float(sw["timestamp"]),
+            }
+            for sw in r.get("lidar_sweeps", []) or []
+        ]
+        cams = {}
+        for name in CAMERA_NAMES:
+            cam = (r.get("images") or {}).get(name)
+            if not cam or cam.get("img_path") is None:
+                continue
+            intrinsics = np.asarray(cam["cam2img"], dtype=np.float64)[:3, :3]
+            lidar2cam = np.asarray(cam["lidar2cam"], dtype=np.float64)
+            camera2lidar = np.linalg.inv(lidar2cam)
+            if lidar2cam_fixed:
+                camera2lidar[:3, 3] = -lidar2cam[:3, 3]
+            cams[name] = {
+                "path": relative_path(cam["img_path"], prefix.get(name)),
+                "intrinsics": intrinsics,
+                "camera2lidar": camera2lidar,
+                "lidar2image": lidar_to_image(intrinsics, camera2lidar),
+                "timestamp": float(cam.get("timestamp", key_time)),
+                "sample_data_token": cam.get("sample_data_token", ""),
+            }
+        instances = r.get("instances", [])
+        m = len(instances)
+        labels, names = _labels_to_ours([inst["bbox_label_3d"] for inst in instances], id_to_name)
+        velocity, velocity_valid = _velocity([inst.get("velocity", [np.nan, np.nan]) for inst in instances], m)
+        num_lidar = np.array([inst.get("num_lidar_pts", -1) for inst in instances], dtype=np.int64)
+        num_radar = np.array([inst.get("num_radar_pts", -1) for inst in instances], dtype=np.int64)
+        record = {
+            "token": r.get("token", ""),
+            "scene_name": r.get("scene_name", ""),
+            "timestamp": key_time,
+            "lidar_token": r.get("lidar_points", {}).get("sample_data_token", ""),
+            "lidar_path": relative_path(lidar["lidar_path"], prefix.get("pts")),
+            "lidar2ego": lidar2ego,
+            "ego2global": ego2global,
+            "sweeps": sweeps,
+            "cams": cams,
+            "gt_labels": labels,
+            "gt_names": names,
+            "num_lidar_pts": num_lidar,
+            "num_radar_pts": num_radar,
+            "valid_flag": np.array(
+                [inst.get("bbox_3d_isvalid", n_l + n_r > 0) for inst, n_l, n_r in zip(instances, num_lidar, num_radar)],
+                dtype=bool,
+            ),
+        }
+        if order == "legacy":
+            boxes7 = legacy_to_boxes(boxes7)
+        records.append(_finish(record, boxes7, velocity, velocity_valid, where))
+    return records
+
+
+def _lidar2cam_translation_is_negated(raw: list[dict], margin: float = 0.2) -> bool:
+    """True when a v1.x file's ``lidar2cam`` translations are ``-c`` (``c`` = camera position).
+
+    Some early mmdetection3d v1.x converters wrote ``lidar2cam = [R^T | -t]`` instead of
+    ``[R^T | -R^T t]``. ``inv(lidar2ego) @ cam2ego`` gives each camera's position up to
+    the ego motion between the camera and LiDAR times; the file is judged buggy when for
+    most cameras ``-t`` is closer to it than the file's own reading by more than
+    ``margin`` metres. Files without ``cam2ego`` are taken as they are.
+    """
+    votes = []
+    for r in raw:
+        if r.get("lidar_points", {}).get("lidar2ego") is None:
+            continue
+        lidar2ego = np.asarray(r["lidar_points"]["lidar2ego"], dtype=np.float64)
+        for cam in (r.get("images") or {}).values():
+            if not cam or cam.get("cam2ego") is None or cam.get("lidar2cam") is None:
+                continue
+            lidar2cam = np.asarray(cam["lidar2cam"], dtype=np.float64)
+            expected = (np.linalg.inv(lidar2ego) @ np.asarray(cam["cam2ego"], dtype=np.float64))[:3, 3]
+            as_file = np.linalg.inv(lidar2cam)[:3, 3]
+            votes.append(np.linalg.norm(-lidar2cam[:3, 3] - expected) + margin < np.linalg.norm(as_file - expected))
+    return bool(votes) and float(np.mean(votes)) > 0.5
+
+
+def _sweep_to_lidar(sweep: dict, lidar2ego: np.ndarray, ego2global: np.ndarray, where: str) -> np.ndarray:
+    """Sweep LiDAR -> keyframe LiDAR of a v1.x ``lidar_sweeps`` entry.
+
+    From the sweep's own poses when it has them (exact), else the inverse of the
+    stored keyframe -> sweep matrix (``lidar2sensor``; older files call it ``lidar2cam``).
+    """
+    points = sweep.get("lidar_points", {})
+    if sweep.get("ego2global") is not None and points.get("lidar2ego") is not None:
+        sweep_pose = np.asarray(sweep["ego2global"], dtype=np.float64) @ np.asarray(points["lidar2ego"], dtype=np.float64)
+        return np.linalg.inv(ego2global @ lidar2ego) @ sweep_pose
+    for key in ("lidar2sensor", "lidar2cam"):
+        if points.get(key) is not None:
+            return np.linalg.inv(np.asarray(points[key], dtype=np.float64))
+    raise ValueError(f"{where}: a lidar_sweeps entry has neither poses nor lidar2sensor")
+
+
+def read_legacy_infos(path: str | Path) -> list[dict[str, Any]]:
+    """Reads a legacy (mmdetection3d v0.x / BEVFusion / OpenPCDet-era) pickle ``{"infos": [...]}``.
+
+    ``gt_boxes`` ``(N, 7)`` ``[x, y, z, w, l, h, -yaw - pi/2]`` (z centre), ``gt_velocity``
+    ``(N, 2)`` LiDAR frame, ``gt_names`` detection names, quaternion poses, sweeps and
+    cameras with ``sensor2lidar_rotation`` / ``_translation`` (``p_lidar = R p + t``),
+    timestamps in microseconds.
+    """
+    content = read_pickle(path)
+    if not isinstance(content, dict) or not isinstance(content.get("infos"), list):
+        raise ValueError(f"info file {path}: not a legacy info file (no 'infos' list)")
+    records = []
+    for i, r in enumerate(content["infos"]):
+        where = f"info file {path}, infos[{i}]"
+        try:
+            records.append(_legacy_record(r, where))
+        except KeyError as exc:
+            raise ValueError(f"{where}: missing field {exc.args[0]!r}") from None
+    return records
+
+
+def _rigid(rotation, translation) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = np.asarray(rotation, dtype=np.float64)
+    m[:3, 3] = np.asarray(translation, dtype=np.float64).reshape(3)
+    return m
+
+
+def _legacy_record(r: dict, where: str) -> dict:
+    key_time = float(r["timestamp"]) * 1e-6
+    sweeps = [
+        {
+            "path": relative_path(sw["data_path"]),
+            "sensor2lidar": _rigid(sw["sensor2lidar_rotation"], sw["sensor2lidar_translation"]),
+            "time_lag": key_time - float(sw["timestamp"]) * 1e-6,
+        }
+        for sw in r.get("sweeps", [])
+    ]
+    cams = {}
+    for name in CAMERA_NAMES:
+        cam = r.get("cams", {}).get(name)
+        if cam is None:
+            continue
+        camera2lidar = _rigid(cam["sensor2lidar_rotation"], cam["sensor2lidar_translation"])
+        intrinsics = np.asarray(cam["cam_intrinsic"], dtype=np.float64)
+        cams[name] = {
+            "path": relative_path(cam["data_path"]),
+            "intrinsics": intrinsics,
+            "camera2lidar": camera2lidar,
+            "lidar2image": lidar_to_image(intrinsics, camera2lidar),
+            "timestamp": float(cam["timestamp"]) * 1e-6,
+            "sample_data_token": cam.get("sample_data_token", ""),
+        }
+    names = [str(n) for n in r.get("gt_names", [])]
+    m = len(names)
+    boxes = np.asarray(r.get("gt_boxes", np.zeros((0, 7))), dtype=np.float64).reshape(-1, 7)
+    if boxes.shape[0] != m:
+        raise ValueError(f"{where}: {boxes.shape[0]} gt_boxes for {m} gt_names")
+    velocity, velocity_valid = _velocity(r.get("gt_velocity", np.full((m, 2), np.nan)), m)
+    num_lidar = np.asarray(r.get("num_lidar_pts", np.full(m, -1)), dtype=np.int64)
+    num_radar = np.asarray(r.get("num_radar_pts", np.full(m, -1)), dtype=np.int64)
+    record = {
+        "token": r["token"],
+        "scene_name": r.get("scene_name", ""),
+        "timestamp": key_time,
+        "lidar_token": r.get("lidar_token", ""),
+        "lidar_path": relative_path(r["lidar_path"]),
+        "lidar2ego": pose_matrix(r["lidar2ego_translation"], r["lidar2ego_rotation"]),
+        "ego2global": pose_matrix(r["ego2global_translation"], r["ego2global_rotation"]),
+        "sweeps": sweeps,
+        "cams": cams,
+        "gt_labels": np.array([CLASS_TO_LABEL.get(n, -1) for n in names], dtype=np.int64),
+        "gt_names": names,
+        "num_lidar_pts": num_lidar,
+        "num_radar_pts": num_radar,
+        "valid_flag": np.asarray(r.get("valid_flag", (np.maximum(num_lidar, 0) + np.maximum(num_radar, 0)) > 0), dtype=bool),
+    }
+    return _finish(record, legacy_to_boxes(boxes), velocity, velocity_valid, where)
