@@ -1,31 +1,62 @@
-"""Configs of the BEVFusion stages: encoders, fuser, BEV backbone, TransFusion head."""
+"""Configs of the BEVFusion stages: encoders, fuser, BEV backbone, TransFusion head.
+
+Defaults are BEVFusion's published nuScenes settings (``configs/nuscenes/det/
+transfusion/secfpn/camera+lidar/swint_v0p075``); :mod:`dgfusion.configs` holds the
+named paper / CPU-sized variants. :func:`check_detector_config` rejects
+semantically inconsistent combinations (for example a camera BEV grid that does
+not coincide with the LiDAR grid) with a message naming the keys.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 
 @dataclass
 class LidarEncoderConfig:
-    """``voxelnet`` (sparse 3D, spconv) or ``pillars`` (dense, CPU-friendly), giving ``F_L``."""
+    """``voxelnet`` (sparse 3D, spconv) or ``pillars`` (dense, CPU-friendly), giving ``F_L``.
+
+    ``voxelnet``: mean VFE + sparse residual encoder (stride 8 in x/y), height
+    compression; ``out_channels`` must equal ``encoder_channels[-1][-1]`` times the
+    compressed height (2 for 41 z-voxels). ``pillars``: PointPillars feature net
+    (``pfn_channels``), scatter, then ``log2(output_stride)`` stride-2 convs and a
+    3x3 conv to ``out_channels``.
+    """
 
     type: Literal["voxelnet", "pillars"] = "pillars"
+    in_channels: int = 5  # x, y, z, intensity, time lag
     out_channels: int = 256  # C_L
     output_stride: int = 8
+    # voxelnet (BEVFusion SparseEncoder)
+    encoder_channels: tuple[tuple[int, ...], ...] = ((16, 16, 32), (32, 32, 64), (64, 64, 128), (128, 128))
+    encoder_z_paddings: tuple[int, ...] = (1, 1, 0)  # z padding of the three stride-2 sparse convs
+    base_channels: int = 16
+    # pillars
+    pfn_channels: int = 64
 
 
 @dataclass
 class CameraEncoderConfig:
-    """timm backbone + FPN + LSS depth view transform, giving ``F_C`` on the LiDAR grid."""
+    """timm backbone + FPN + LSS depth view transform, giving ``F_C`` on the LiDAR grid.
+
+    ``xbound``/``ybound``/``zbound``/``depth_bins`` are ``(min, max, step)`` in metres;
+    the LSS grid is pooled at ``xbound[2]`` and then downsampled by ``downsample``,
+    so ``xbound[2] * downsample`` must equal the LiDAR BEV cell.
+    """
 
     backbone: str = "resnet18"
+    backbone_kwargs: dict[str, Any] = field(default_factory=dict)  # extra timm.create_model kwargs
+    out_indices: tuple[int, ...] = (2, 3, 4)
     pretrained_path: str | None = None
+    fpn_channels: int = 256
+    feature_stride: int = 8  # stride of the image feature the view transform lifts
     out_channels: int = 80  # C_C
     depth_bins: tuple[float, float, float] = (1.0, 60.0, 0.5)
     xbound: tuple[float, float, float] = (-54.0, 54.0, 0.3)
     ybound: tuple[float, float, float] = (-54.0, 54.0, 0.3)
     zbound: tuple[float, float, float] = (-10.0, 10.0, 20.0)
+    downsample: int = 2
     use_depth_hints: bool = False
 
 
@@ -49,11 +80,127 @@ class BevBackboneConfig:
 
 @dataclass
 class HeadConfig:
-    """TransFusion head."""
+    """TransFusion head (one decoder layer), its assigner, losses and decoding."""
 
     num_proposals: int = 200
     hidden_channels: int = 128
     num_heads: int = 8
     ffn_channels: int = 256
+    head_conv: int = 64  # hidden width of the FFN prediction branches
+    dropout: float = 0.1
     nms_kernel_size: int = 3
+    nms_exempt_labels: tuple[int, ...] = (8, 9)  # pedestrian, traffic_cone: no max-pool suppression
     score_threshold: float = 0.0
+    post_center_range: tuple[float, float, float, float, float, float] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
+    # targets
+    gaussian_overlap: float = 0.1
+    min_radius: int = 2
+    # code order: cx, cy, z, log dx, log dy, log dz, sin, cos, vx, vy
+    code_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+    # Hungarian assigner costs
+    cls_cost_weight: float = 0.15
+    reg_cost_weight: float = 0.25
+    iou_cost_weight: float = 0.25
+    # losses
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    loss_cls_weight: float = 1.0
+    loss_bbox_weight: float = 0.25
+    loss_heatmap_weight: float = 1.0
+
+
+def lidar_bev_grid(cfg):
+    """The BEV grid of ``F_L`` (and of ``F_C``, the fused map and the head) for a ``DetectorConfig``."""
+    from dgfusion.conventions import BevGrid
+
+    return BevGrid.from_range(cfg.voxel.point_cloud_range, cfg.voxel.voxel_size[0], cfg.lidar.output_stride)
+
+
+def camera_bev_grid(camera: CameraEncoderConfig):
+    """The BEV grid of ``F_C`` implied by the LSS bounds and ``downsample``."""
+    from dgfusion.conventions import BevGrid
+
+    return BevGrid(
+        camera.xbound[0], camera.ybound[0], camera.xbound[1], camera.ybound[1], camera.xbound[2] * camera.downsample
+    )
+
+
+def check_detector_config(cfg) -> None:
+    """Raises ``ValueError`` naming the keys of a semantically inconsistent ``DetectorConfig``."""
+    voxel, lidar, camera, head, backbone = cfg.voxel, cfg.lidar, cfg.camera, cfg.head, cfg.backbone
+    pcr, vs = voxel.point_cloud_range, voxel.voxel_size
+    for axis in range(3):
+        extent = pcr[axis + 3] - pcr[axis]
+        if extent <= 0 or vs[axis] <= 0:
+            raise ValueError(f"config: voxel.point_cloud_range / voxel.voxel_size axis {axis} is empty or non-positive")
+        if abs(extent / vs[axis] - round(extent / vs[axis])) > 1e-4:
+            raise ValueError(
+                f"config: voxel.point_cloud_range extent {extent} along axis {axis} is not a multiple of "
+                f"voxel.voxel_size[{axis}] = {vs[axis]}"
+            )
+    if abs(vs[0] - vs[1]) > 1e-9:
+        raise ValueError(f"config: voxel.voxel_size x and y must be equal (square BEV cells), got {vs[0]} and {vs[1]}")
+    stride = lidar.output_stride
+    if stride < 1 or stride & (stride - 1):
+        raise ValueError(f"config: lidar.output_stride must be a power of two, got {stride}")
+    nx = round((pcr[3] - pcr[0]) / vs[0])
+    if nx % stride or round((pcr[4] - pcr[1]) / vs[1]) % stride:
+        raise ValueError(f"config: voxel grid {nx} cells is not divisible by lidar.output_stride = {stride}")
+    if lidar.type == "pillars" and round((pcr[5] - pcr[2]) / vs[2]) != 1:
+        raise ValueError(
+            "config: lidar.type 'pillars' needs one voxel in z: voxel.voxel_size[2] must equal the z extent of "
+            f"voxel.point_cloud_range ({pcr[5] - pcr[2]}), got {vs[2]}"
+        )
+    if lidar.type == "voxelnet":
+        encoder_stride = 2 ** (len(lidar.encoder_channels) - 1)
+        if stride != encoder_stride:
+            raise ValueError(
+                f"config: lidar.type 'voxelnet' with {len(lidar.encoder_channels)} lidar.encoder_channels stages has "
+                f"stride {encoder_stride}, got lidar.output_stride = {stride}"
+            )
+        if len(lidar.encoder_z_paddings) != len(lidar.encoder_channels) - 1:
+            raise ValueError("config: lidar.encoder_z_paddings needs one value per stride-2 stage (len(encoder_channels) - 1)")
+        from dgfusion.models.lidar.voxelnet import compressed_height
+
+        depth = compressed_height(round((pcr[5] - pcr[2]) / vs[2]) + 1, lidar.encoder_z_paddings)
+        expected = lidar.encoder_channels[-1][-1] * depth
+        if lidar.out_channels != expected:
+            raise ValueError(
+                f"config: lidar.out_channels must be encoder_channels[-1][-1] * compressed height = {expected} "
+                f"for this voxel grid, got {lidar.out_channels}"
+            )
+    lg, cg = lidar_bev_grid(cfg), camera_bev_grid(camera)
+    if any(abs(a - b) > 1e-6 for a, b in zip((lg.x_min, lg.y_min, lg.x_max, lg.y_max, lg.cell), (cg.x_min, cg.y_min, cg.x_max, cg.y_max, cg.cell))):
+        raise ValueError(
+            "config: the camera BEV grid (camera.xbound, camera.ybound, camera.downsample) "
+            f"{cg} does not coincide with the LiDAR BEV grid (voxel.point_cloud_range, voxel.voxel_size, "
+            f"lidar.output_stride) {lg}"
+        )
+    h_img, w_img = cfg.data.image_size
+    fs = camera.feature_stride
+    if h_img % fs or w_img % fs:
+        raise ValueError(f"config: data.image_size {tuple(cfg.data.image_size)} is not divisible by camera.feature_stride = {fs}")
+    if camera.use_depth_hints and (fs % 4 or fs < 4):
+        raise ValueError(f"config: camera.use_depth_hints needs camera.feature_stride a multiple of 4, got {fs}")
+    if not (camera.depth_bins[1] > camera.depth_bins[0] > 0 and camera.depth_bins[2] > 0):
+        raise ValueError(f"config: camera.depth_bins must be (min > 0, max > min, step > 0), got {camera.depth_bins}")
+    n = len(backbone.layer_nums)
+    for key in ("layer_strides", "num_filters", "upsample_strides", "num_upsample_filters"):
+        if len(getattr(backbone, key)) != n:
+            raise ValueError(f"config: backbone.{key} needs {n} values (one per backbone.layer_nums), got {len(getattr(backbone, key))}")
+    total = 1
+    for s, u in zip(backbone.layer_strides, backbone.upsample_strides):
+        total *= s
+        if total != u:
+            raise ValueError(
+                f"config: backbone.upsample_strides must bring every stage back to stride 1 "
+                f"(cumulative layer_strides {total}, upsample {u})"
+            )
+    if lg.height % total or lg.width % total:
+        raise ValueError(f"config: BEV grid {lg.height}x{lg.width} not divisible by the backbone stride {total}")
+    if head.hidden_channels % head.num_heads:
+        raise ValueError(f"config: head.hidden_channels {head.hidden_channels} not divisible by head.num_heads {head.num_heads}")
+    if head.num_proposals < 1 or head.num_proposals > lg.height * lg.width:
+        raise ValueError(f"config: head.num_proposals must be in [1, H*W = {lg.height * lg.width}], got {head.num_proposals}")
+    if len(head.code_weights) != 10:
+        raise ValueError(f"config: head.code_weights needs 10 values, got {len(head.code_weights)}")

@@ -1,0 +1,56 @@
+"""timm image backbone returning multi-scale NCHW features."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+
+class ImageBackbone(nn.Module):
+    """``timm.create_model(name, features_only=True, out_indices=...)``; weights only from a local file.
+
+    ``forward(images (B', 3, H, W)) -> list of (B', C_i, H / r_i, W / r_i)``; Swin's
+    NHWC outputs are permuted to NCHW. ``channels`` / ``reductions`` describe the
+    levels. Swin models get ``img_size = image_size`` unless given in ``kwargs``.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        out_indices: tuple[int, ...],
+        image_size: tuple[int, int],
+        pretrained_path: str | None = None,
+        kwargs: dict[str, Any] | None = None,
+    ):
+        super().__init__()
+        import timm
+
+        extra = {k: tuple(v) if isinstance(v, list) else v for k, v in (kwargs or {}).items()}
+        if name.startswith("swin") and "img_size" not in extra:
+            extra["img_size"] = tuple(image_size)
+        pretrained = pretrained_path is not None
+        if pretrained:
+            path = Path(pretrained_path)
+            if not path.is_file():
+                raise FileNotFoundError(f"camera.pretrained_path: no weights file at {pretrained_path!r}")
+            # timm's local-file source: filters the classifier, adapts to features_only; never downloads.
+            extra["pretrained_cfg_overlay"] = {"file": str(path)}
+        try:
+            self.net = timm.create_model(name, pretrained=pretrained, features_only=True, out_indices=out_indices, **extra)
+        except RuntimeError as exc:
+            if pretrained:
+                raise ValueError(f"camera.pretrained_path: {pretrained_path!r} does not fit backbone {name!r}: {exc}") from exc
+            raise
+        self.channels: list[int] = list(self.net.feature_info.channels())
+        self.reductions: list[int] = list(self.net.feature_info.reduction())
+        fmt = getattr(self.net, "output_fmt", "NCHW")
+        self.nhwc = str(getattr(fmt, "value", fmt)) == "NHWC"
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        feats = self.net(images)
+        if self.nhwc:
+            feats = [f.permute(0, 3, 1, 2).contiguous() for f in feats]
+        return feats

@@ -1,0 +1,5 @@
+"""Detection heads."""
+
+from dgfusion.models.heads.transfusion import TransFusionHead
+
+__all__ = ["TransFusionHead"]

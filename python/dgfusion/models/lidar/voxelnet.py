@@ -1,0 +1,121 @@
+"""VoxelNet LiDAR encoder (TransFusion-L / BEVFusion ``SparseEncoder``).
+
+Mean voxel features, a sparse 3D residual encoder (submanifold basic blocks, a
+stride-2 sparse conv closing every stage but the last: stride 8 with four
+stages), a final z-only stride-2 conv, and height compression ``(B, C, D, H, W)
+-> (B, C * D, H, W)``. Tensors are in spconv's ``(z, y, x)`` order, the order of
+``Batch.voxel_coords``. The z extent of the sparse grid is ``nz + 1`` as in
+mmdetection3d (41 for 40 voxels), which compresses to height 2.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from dgfusion.models.config import LidarEncoderConfig
+
+
+def _spconv():
+    try:
+        import spconv.pytorch as spconv
+    except ImportError as exc:  # optional extra
+        raise ImportError(
+            "lidar.type 'voxelnet' needs spconv (pip install spconv-cu120 or spconv for CPU); "
+            "use lidar.type 'pillars' without it"
+        ) from exc
+    return spconv
+
+
+def _down(size: int, kernel: int, stride: int, padding: int) -> int:
+    return (size + 2 * padding - kernel) // stride + 1
+
+
+def compressed_height(depth: int, z_paddings) -> int:
+    """z size after the stride-2 stage convs (kernel 3, ``z_paddings``) and the (3, 1, 1)/2 output conv."""
+    for p in z_paddings:
+        depth = _down(depth, 3, 2, p)
+    return _down(depth, 3, 2, 0)
+
+
+def mean_voxel_features(voxels: torch.Tensor, num_points: torch.Tensor) -> torch.Tensor:
+    """Mean of the valid points per voxel: ``(M, P, C), (M,) -> (M, C)`` (padded rows are zero)."""
+    return voxels.sum(dim=1) / num_points.clamp(min=1).to(voxels.dtype).unsqueeze(1)
+
+
+def _norm(c: int) -> nn.BatchNorm1d:
+    return nn.BatchNorm1d(c, eps=1e-3, momentum=0.01)
+
+
+class SparseBasicBlock(nn.Module):
+    """Residual block of two submanifold 3x3x3 convs."""
+
+    def __init__(self, channels: int, indice_key: str):
+        super().__init__()
+        spconv = _spconv()
+        self.conv1 = spconv.SubMConv3d(channels, channels, 3, padding=1, bias=False, indice_key=indice_key)
+        self.bn1 = _norm(channels)
+        self.conv2 = spconv.SubMConv3d(channels, channels, 3, padding=1, bias=False, indice_key=indice_key)
+        self.bn2 = _norm(channels)
+
+    def forward(self, x):
+        out = self.conv1(x)
+        out = out.replace_feature(self.bn1(out.features).relu())
+        out = self.conv2(out)
+        return out.replace_feature((self.bn2(out.features) + x.features).relu())
+
+
+class VoxelNetEncoder(nn.Module):
+    """Voxels -> ``F_L (B, encoder_channels[-1][-1] * D_out, ny / 8, nx / 8)``."""
+
+    def __init__(self, cfg: LidarEncoderConfig, point_cloud_range, voxel_size):
+        super().__init__()
+        spconv = _spconv()
+        pcr = [float(v) for v in point_cloud_range]
+        nx = int(round((pcr[3] - pcr[0]) / voxel_size[0]))
+        ny = int(round((pcr[4] - pcr[1]) / voxel_size[1]))
+        nz = int(round((pcr[5] - pcr[2]) / voxel_size[2]))
+        self.sparse_shape = [nz + 1, ny, nx]
+        base = cfg.base_channels
+        self.conv_input = spconv.SparseSequential(
+            spconv.SubMConv3d(cfg.in_channels, base, 3, padding=1, bias=False, indice_key="subm1"), _norm(base), nn.ReLU()
+        )
+        stages = []
+        cin = base
+        last = len(cfg.encoder_channels) - 1
+        for i, channels in enumerate(cfg.encoder_channels):
+            blocks = []
+            for j, cout in enumerate(channels):
+                if j == len(channels) - 1 and i != last:
+                    zp = cfg.encoder_z_paddings[i]
+                    blocks += [
+                        spconv.SparseConv3d(cin, cout, 3, stride=2, padding=(zp, 1, 1), bias=False, indice_key=f"spconv{i + 2}"),
+                        _norm(cout),
+                        nn.ReLU(),
+                    ]
+                else:
+                    if cin != cout:
+                        raise ValueError(f"lidar.encoder_channels[{i}][{j}]: a residual block keeps {cin} channels, got {cout}")
+                    blocks.append(SparseBasicBlock(cout, indice_key=f"subm{i + 1}"))
+                cin = cout
+            stages.append(spconv.SparseSequential(*blocks))
+        self.stages = nn.ModuleList(stages)
+        self.conv_out = spconv.SparseSequential(
+            spconv.SparseConv3d(cin, cin, (3, 1, 1), stride=(2, 1, 1), bias=False, indice_key="spconv_down2"),
+            _norm(cin),
+            nn.ReLU(),
+        )
+        self.out_channels = cfg.out_channels
+
+    def forward(self, voxels: torch.Tensor, coords: torch.Tensor, num_points: torch.Tensor, batch_size: int) -> torch.Tensor:
+        """``voxels (M, P, C_in)``, ``coords (M, 4)`` int ``(b, z, y, x)``, ``num_points (M,)`` -> ``F_L``."""
+        spconv = _spconv()
+        x = spconv.SparseConvTensor(
+            mean_voxel_features(voxels, num_points), coords.int().contiguous(), self.sparse_shape, batch_size
+        )
+        x = self.conv_input(x)
+        for stage in self.stages:
+            x = stage(x)
+        dense = self.conv_out(x).dense()  # (B, C, D, H, W)
+        b, c, d, h, w = dense.shape
+        return dense.reshape(b, c * d, h, w)
