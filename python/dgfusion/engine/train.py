@@ -222,6 +222,8 @@ def fit(
             if step >= total_steps:
                 break
             sampler.set_epoch(epoch)
+            if hasattr(dataset, "set_epoch"):  # NuScenesDataset: per-(epoch, item) augmentation draws
+                dataset.set_epoch(epoch)
             sampler.start = epoch_step * tc.batch_size
             generator.manual_seed(tc.seed * 100_003 + epoch)
             model.train()
@@ -403,6 +405,7 @@ def train(
     workers: int | None = None,
     stop_at_step: int | None = None,
     progress: bool = True,
+    split: str = "train",
 ) -> TrainResult:
     """Builds the detector of ``cfg`` and its training set from ``data_root``, and runs :func:`fit`.
 
@@ -415,7 +418,13 @@ def train(
     cfg = apply_overrides(cfg, epochs=epochs, max_steps=max_steps, batch_size=batch_size, workers=workers)
     ctx = init_distributed(device)
     try:
-        dataset = build_dataset(cfg, data_root, infos, split="train", training=True, work_dir=Path(work_dir))
+        # rank 0 first: it may write the info file that the other ranks then read
+        dataset = None
+        if ctx.is_main:
+            dataset = build_dataset(cfg, data_root, infos, split=split, training=True, work_dir=Path(work_dir))
+        barrier(ctx)
+        if dataset is None:
+            dataset = build_dataset(cfg, data_root, infos, split=split, training=True, work_dir=Path(work_dir))
         _seed_all(cfg.train.seed)  # identical initial weights on every rank
         model = build_detector(cfg)
         return fit(

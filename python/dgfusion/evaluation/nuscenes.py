@@ -277,8 +277,10 @@ def make_detection_eval(
         for token in split:
             data["results"].setdefault(token, [])
         results_path = write_results(data, output_dir / "results_padded.json")
-    quiet = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
-    with quiet:
+    with contextlib.ExitStack() as quiet:
+        if not verbose:  # the devkit prints and draws progress bars while loading
+            quiet.enter_context(contextlib.redirect_stdout(io.StringIO()))
+            quiet.enter_context(contextlib.redirect_stderr(io.StringIO()))
         evaluator = DetectionEval(
             nusc, config=config, result_path=str(results_path), eval_set=eval_set, output_dir=str(output_dir), verbose=verbose
         )

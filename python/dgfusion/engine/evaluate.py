@@ -1,0 +1,146 @@
+"""Evaluation: ``dgfusion evaluate CONFIG CHECKPOINT --data-root D [--eval-set mini_val]``.
+
+Runs the checkpoint over the eval split, writes the nuScenes results JSON
+(``results_nusc.json``, boxes in the global frame) and the devkit's metrics
+(``metrics.json`` = the devkit summary plus the checkpoint and config; the devkit's own
+``metrics_summary.json`` / ``metrics_details.json`` beside it), and prints mAP, NDS, the
+TP errors and the per-class table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+
+from dgfusion.config import DetectorConfig
+from dgfusion.structures import Detections, collate
+
+
+def run_inference(
+    model: nn.Module,
+    dataset: Dataset,
+    device: torch.device,
+    *,
+    batch_size: int = 1,
+    workers: int = 0,
+    amp: bool = False,
+    progress: bool = True,
+) -> tuple[list[Detections], list[dict[str, Any]]]:
+    """``model`` in eval mode over ``dataset`` in order; detections (on the CPU) and metas, one per sample."""
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers, collate_fn=collate)
+    model.to(device).eval()
+    detections: list[Detections] = []
+    metas: list[dict[str, Any]] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(dataset), desc="inference", dynamic_ncols=True, mininterval=1.0)
+    autocast = torch.autocast(device_type=device.type, dtype=torch.float16) if amp and device.type == "cuda" else contextlib.nullcontext()
+    with torch.no_grad(), autocast:
+        for batch in loader:
+            out = model(batch.to(device, non_blocking=True))
+            if not isinstance(out, list) or len(out) != batch.batch_size:
+                raise TypeError(f"model returned {type(out).__name__} in eval mode; expected one Detections per sample")
+            detections += [Detections(d.boxes.float().cpu(), d.scores.float().cpu(), d.labels.cpu()) for d in out]
+            metas += batch.metas
+            if bar is not None:
+                bar.update(batch.batch_size)
+    if bar is not None:
+        bar.close()
+    return detections, metas
+
+
+def devkit_split(eval_set: str, version: str) -> str:
+    """Our split names -> the devkit's: ``val``/``train`` of a ``*-mini`` version are ``mini_val``/``mini_train``."""
+    if version.endswith("mini") and eval_set in ("train", "val"):
+        return f"mini_{eval_set}"
+    return eval_set
+
+
+def load_detector(cfg: DetectorConfig, checkpoint: str | Path) -> nn.Module:
+    """The detector of ``cfg`` with the weights of ``checkpoint`` (checked against the model)."""
+    from dgfusion.engine.checkpoint import load_model_weights
+    from dgfusion.models import build_detector
+
+    model = build_detector(cfg)
+    load_model_weights(model, checkpoint, cfg.name)
+    return model
+
+
+def evaluate(
+    cfg: DetectorConfig,
+    checkpoint: str | Path,
+    data_root: str | Path,
+    *,
+    infos: str | Path | Sequence[dict[str, Any]] | None = None,
+    out_dir: str | Path | None = None,
+    eval_set: str = "val",
+    device: str | None = None,
+    batch_size: int = 1,
+    workers: int = 0,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluates ``checkpoint`` on ``eval_set``; returns the devkit summary (``mean_ap``, ``nd_score``, ...).
+
+    The devkit evaluates exactly the samples of the infos (the whole split unless
+    ``infos`` selects fewer). ``out_dir`` defaults to ``<checkpoint dir>/eval_<checkpoint name>``.
+    """
+    from dgfusion.engine.data import build_dataset
+    from dgfusion.engine.distributed import resolve_device
+    from dgfusion.evaluation.nuscenes import export_results, find_version, format_metrics, load_nusc, run_detection_eval, write_results
+
+    checkpoint = Path(checkpoint)
+    out = Path(out_dir) if out_dir is not None else checkpoint.parent / f"eval_{checkpoint.stem}"
+    model = load_detector(cfg, checkpoint)
+    dataset = build_dataset(cfg, data_root, infos, split=eval_set, training=False, work_dir=out)
+    dev = resolve_device(device)
+    detections, metas = run_inference(
+        model, dataset, dev, batch_size=batch_size, workers=workers, amp=cfg.train.amp, progress=progress
+    )
+    results_path = write_results(export_results(detections, metas), out / "results_nusc.json")
+    version = find_version(data_root)
+    summary = run_detection_eval(
+        load_nusc(data_root, version), results_path, devkit_split(eval_set, version), out,
+        sample_tokens=[m["token"] for m in metas],
+    )
+    report = {"checkpoint": str(checkpoint), "config_name": cfg.name, "eval_set": eval_set, "num_samples": len(metas), **summary}
+    (out / "metrics.json").write_text(json.dumps(report, indent=2))
+    print(format_metrics(summary))
+    print(f"results: {results_path}\nmetrics: {out / 'metrics.json'}")
+    return summary
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", help="a named config or a YAML file (the one the checkpoint was trained with)")
+    parser.add_argument("checkpoint", help="checkpoint file (e.g. WORK_DIR/latest.pth)")
+    parser.add_argument("--data-root", required=True, help="nuScenes-format data root")
+    parser.add_argument("--infos", help="info file of the eval split (default: found in or created from the data root)")
+    parser.add_argument("--out", help="output folder (default: next to the checkpoint)")
+    parser.add_argument("--eval-set", default="val", help="split to evaluate: val, mini_val, or a custom split name")
+    parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
+    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=0, help="data-loader workers")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dgfusion.config import load_config
+    from dgfusion.engine.train import run_cleanly
+
+    def go() -> int:
+        evaluate(
+            load_config(args.config), args.checkpoint, args.data_root, infos=args.infos, out_dir=args.out,
+            eval_set=args.eval_set, device=args.device, batch_size=args.batch_size, workers=args.workers,
+            progress=not args.no_progress,
+        )
+        return 0
+
+    return run_cleanly("evaluate", go)

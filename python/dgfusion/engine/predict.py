@@ -1,0 +1,138 @@
+"""Prediction: ``dgfusion predict CONFIG CHECKPOINT --data-root D [--samples TOKEN ...] [--out F]``.
+
+Boxes stay in each sample's LiDAR frame, ``(x, y, z, dx, dy, dz, yaw, vx, vy)``. ``--out``
+writes ``{token: {"boxes": [[9 floats], ...], "scores": [...], "labels": [...],
+"names": [...]}}`` as JSON; without it the boxes are printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any, Sequence
+
+from dgfusion.config import DetectorConfig
+from dgfusion.conventions import CLASS_NAMES
+from dgfusion.structures import Detections
+
+
+def predict(
+    cfg: DetectorConfig,
+    checkpoint: str | Path,
+    data_root: str | Path,
+    *,
+    samples: Sequence[str] | None = None,
+    infos: str | Path | None = None,
+    split: str | None = None,
+    device: str | None = None,
+    batch_size: int = 1,
+    score_threshold: float = 0.0,
+    progress: bool = False,
+) -> list[Detections]:
+    """Detections (LiDAR frame, on the CPU) for ``samples`` (tokens; default every sample of ``split``).
+
+    Without ``infos``, tokens are looked up in the infos of ``split`` (default: every
+    scene, ``"all"``, when ``samples`` are given, else ``"val"``).
+
+    One :class:`Detections` per token, in the order of ``samples`` (of the infos when
+    ``samples`` is None), keeping boxes with ``score >= score_threshold``.
+    """
+    return predict_with_tokens(
+        cfg, checkpoint, data_root, samples=samples, infos=infos, split=split, device=device,
+        batch_size=batch_size, score_threshold=score_threshold, progress=progress,
+    )[1]
+
+
+def predict_with_tokens(
+    cfg: DetectorConfig,
+    checkpoint: str | Path,
+    data_root: str | Path,
+    *,
+    samples: Sequence[str] | None = None,
+    infos: str | Path | None = None,
+    split: str | None = None,
+    device: str | None = None,
+    batch_size: int = 1,
+    score_threshold: float = 0.0,
+    progress: bool = False,
+) -> tuple[list[str], list[Detections]]:
+    """:func:`predict`, also returning the sample tokens in order."""
+    from dgfusion.engine.data import build_dataset, resolve_infos, select_tokens
+    from dgfusion.engine.distributed import resolve_device
+    from dgfusion.engine.evaluate import load_detector, run_inference
+
+    model = load_detector(cfg, checkpoint)
+    split = split or ("all" if samples else "val")
+    records = resolve_infos(data_root, infos, split, work_dir=None)
+    if samples:
+        records = select_tokens(records, list(samples))
+    dataset = build_dataset(cfg, data_root, records, split=split, training=False)
+    detections, metas = run_inference(model, dataset, resolve_device(device), batch_size=batch_size, progress=progress)
+    kept = [_above(d, score_threshold) for d in detections]
+    return [m["token"] for m in metas], kept
+
+
+def _above(det: Detections, threshold: float) -> Detections:
+    keep = det.scores >= threshold
+    return Detections(det.boxes[keep], det.scores[keep], det.labels[keep])
+
+
+def detections_to_json(tokens: Sequence[str], detections: Sequence[Detections]) -> dict[str, Any]:
+    """``{token: {"boxes", "scores", "labels", "names"}}`` (plain lists)."""
+    return {
+        t: {
+            "boxes": d.boxes.tolist(),
+            "scores": d.scores.tolist(),
+            "labels": d.labels.tolist(),
+            "names": [CLASS_NAMES[i] if 0 <= i < len(CLASS_NAMES) else "other" for i in d.labels.tolist()],
+        }
+        for t, d in zip(tokens, detections)
+    }
+
+
+def format_detections(token: str, det: Detections, limit: int = 20) -> str:
+    """A table of a sample's highest-scoring boxes."""
+    lines = [f"sample {token}: {len(det)} boxes (LiDAR frame)"]
+    lines.append("  class                 score      x       y       z      dx     dy     dz    yaw     vx     vy")
+    order = det.scores.argsort(descending=True)[:limit]
+    for i in order.tolist():
+        label = int(det.labels[i])
+        name = CLASS_NAMES[label] if 0 <= label < len(CLASS_NAMES) else "other"
+        values = " ".join(f"{v:6.2f}" for v in det.boxes[i].tolist())
+        lines.append(f"  {name:<20s}  {float(det.scores[i]):.3f}  {values}")
+    return "\n".join(lines)
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", help="a named config or a YAML file (the one the checkpoint was trained with)")
+    parser.add_argument("checkpoint", help="checkpoint file")
+    parser.add_argument("--data-root", required=True, help="nuScenes-format data root")
+    parser.add_argument("--infos", help="info file holding the samples (default: found in or created from the data root)")
+    parser.add_argument("--split", help="split whose infos are searched when --infos is absent (default: all with --samples, else val)")
+    parser.add_argument("--samples", nargs="+", metavar="TOKEN", help="sample tokens (default: the whole split)")
+    parser.add_argument("--out", help="write the boxes as JSON here instead of printing them")
+    parser.add_argument("--score-threshold", type=float, default=0.0)
+    parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dgfusion.config import load_config
+    from dgfusion.engine.train import run_cleanly
+
+    def go() -> int:
+        tokens, dets = predict_with_tokens(
+            load_config(args.config), args.checkpoint, args.data_root, samples=args.samples, infos=args.infos,
+            split=args.split, device=args.device, score_threshold=args.score_threshold,
+        )
+        if args.out:
+            out = Path(args.out)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(detections_to_json(tokens, dets)))
+            print(f"wrote boxes of {len(tokens)} samples to {out}")
+        else:
+            for token, det in zip(tokens, dets):
+                print(format_detections(token, det))
+        return 0
+
+    return run_cleanly("predict", go)
