@@ -1,0 +1,524 @@
+"""Synthetic nuScenes-format datasets with both kinds of hard instance.
+
+``make_dataset(out_dir, scenes, samples_per_scene, seed)`` (CLI: ``dgfusion
+make-dataset OUT --scenes N --samples-per-scene K --seed S``) writes a dataroot
+that ``nuscenes.nuscenes.NuScenes(version, dataroot)`` loads and the devkit's
+``DetectionEval`` evaluates, both unmodified:
+
+- ``OUT/<version>/*.json``: all 13 devkit tables. ``<version>`` is ``v1.0-mini``
+  for up to 10 scenes (official ``mini_train`` / ``mini_val`` scene names: 1 val
+  scene for 2-5 scenes, 2 for 6-10, none for a single scene) and ``v1.0-trainval``
+  beyond (official ``train`` / ``val`` names, 15% val), so the devkit's
+  ``create_splits_scenes()`` finds them.
+- ``OUT/splits.json``: ``{"version", "train": [scene names], "val": [...],
+  "train_split", "val_split"}`` (the devkit split names, e.g. ``"mini_val"``) and
+  ``"generator"`` (the arguments that made the set).
+- ``OUT/samples/LIDAR_TOP/*.pcd.bin`` (keyframes, 2 Hz) and
+  ``OUT/sweeps/LIDAR_TOP/*.pcd.bin`` (the 9 sweeps before each keyframe, so every
+  keyframe, the first included, has 10 scans at 20 Hz): float32 ``(N, 5)`` x, y,
+  z, intensity (0-255), ring (0 = lowest beam) in the LIDAR_TOP frame. Sweeps use
+  ``sweep_azimuth_steps`` (a coarser azimuth resolution than keyframes, to stay fast).
+- ``OUT/samples/CAM_*/*.jpg``: the six cameras at keyframes only, ``image_size``
+  (H, W), nuScenes-like intrinsics (scaled from 1600x900) and extrinsics. Camera
+  timestamps lag/lead the LiDAR keyframe by a few ms (:data:`CAMERA_TIME_OFFSETS_US`)
+  and every sample_data has its own ego pose, as in nuScenes.
+- ``OUT/maps/<token>.png``: one semantic-prior raster (road and sidewalks, 0.1 m
+  per pixel, global frame) shared by all logs.
+
+Frames: LIDAR_TOP sits 1.84 m above the ground, yawed -90 deg (its +x points to
+the ego's right, as on the nuScenes car); ego poses are yaw-only with z = 0;
+quaternions are ``(w, x, y, z)``; timestamps are microseconds.
+
+Annotations (``sample_annotation``) cover objects within
+:data:`ANNOTATION_RANGE` m of the ego at each keyframe, all 10 detection classes
+with nuScenes category and attribute names. ``num_lidar_pts`` is the number of
+keyframe points inside the box; ``num_radar_pts`` is 0 (no radar is simulated);
+the visibility token bins the fraction of the object's pixels visible over the
+six cameras (the nuScenes definition; z-buffer at :data:`VISIBILITY_SIZE` or the
+image size if larger). Two extra fields, ignored by the devkit:
+
+- ``dgfusion_hardness``: ``"easy"``, ``"lidar_hard"`` (sparse or missing in the
+  LiDAR, clear in the images) or ``"camera_hard"`` (dense points, hard to see in
+  the images); a property of the instance, the same on all its annotations.
+- ``dgfusion_hard_kind``: ``"none"``; for lidar_hard ``"distant"`` (a vehicle
+  36-46 m ahead/behind keeping the ego's speed), ``"small"`` (0.55-0.7 x the class
+  size; pedestrians become ``human.pedestrian.child``) or ``"dark"`` (reflectivity
+  0.002-0.008: few or no returns, normal appearance); for camera_hard ``"dim"``
+  (12-25% contrast against the road colour) or ``"occluded"`` (a standing
+  pedestrian or parked bicycle behind a foliage hedge: the cameras see leaves,
+  75% of the LiDAR beams pass through the gaps).
+
+Exactly ``round(fraction * objects_per_scene)`` objects per scene get each hard
+label (a few may fail to find room and be dropped). Instances with 0 points are
+kept (the devkit's GT filter drops them at evaluation, as for real data).
+The same arguments give the same bytes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from pyquaternion import Quaternion
+
+from dgfusion.conventions import CAMERA_NAMES
+from dgfusion.data import synthetic_scene as sc
+from dgfusion.data import synthetic_sensors as ss
+
+KEYFRAME_EVERY = 10  # LiDAR at 20 Hz, keyframes at 2 Hz
+LIDAR_PERIOD_US = 50_000
+ANNOTATION_RANGE = 60.0
+VISIBILITY_SIZE = (180, 320)
+LIDAR_TRANSLATION = (0.943, 0.0, 1.84)
+LIDAR_YAW = -np.pi / 2
+# channel: (translation in the ego frame, yaw [deg], focal length, cx, cy) for 1600x900 images.
+CAMERA_RIGS: dict[str, tuple[tuple[float, float, float], float, float, float, float]] = {
+    "CAM_FRONT": ((1.70, 0.016, 1.51), 0.0, 1266.4, 816.3, 491.5),
+    "CAM_FRONT_RIGHT": ((1.55, -0.49, 1.50), -55.0, 1260.8, 807.9, 495.3),
+    "CAM_FRONT_LEFT": ((1.52, 0.49, 1.51), 55.0, 1272.6, 826.6, 479.8),
+    "CAM_BACK": ((0.03, 0.0, 1.57), 180.0, 809.2, 829.2, 481.8),
+    "CAM_BACK_LEFT": ((1.04, 0.48, 1.56), 110.0, 1256.7, 817.8, 451.9),
+    "CAM_BACK_RIGHT": ((1.04, -0.48, 1.56), -110.0, 1259.5, 807.3, 501.2),
+}
+CAMERA_TIME_OFFSETS_US = {
+    "CAM_FRONT": 0, "CAM_FRONT_RIGHT": 8_000, "CAM_BACK_RIGHT": 16_000,
+    "CAM_BACK": 24_000, "CAM_BACK_LEFT": -16_000, "CAM_FRONT_LEFT": -8_000,
+}
+CATEGORIES = (
+    "animal", "human.pedestrian.adult", "human.pedestrian.child", "human.pedestrian.construction_worker",
+    "human.pedestrian.personal_mobility", "human.pedestrian.police_officer", "human.pedestrian.stroller",
+    "human.pedestrian.wheelchair", "movable_object.barrier", "movable_object.debris",
+    "movable_object.pushable_pullable", "movable_object.trafficcone", "static_object.bicycle_rack",
+    "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid", "vehicle.car", "vehicle.construction",
+    "vehicle.emergency.ambulance", "vehicle.emergency.police", "vehicle.motorcycle", "vehicle.trailer",
+    "vehicle.truck",
+)
+ATTRIBUTES = (
+    "vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
+    "pedestrian.sitting_lying_down", "pedestrian.standing", "pedestrian.moving",
+)
+VISIBILITY_LEVELS = (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100"))
+TABLES = (
+    "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
+    "sample_annotation", "sample_data", "scene", "sensor", "visibility",
+)
+BASE_TIMESTAMP_US = 1_600_000_000_000_000
+# The devkit's official v1.0-mini scene names (nuscenes.utils.splits), copied so that
+# small sets need not import the devkit; tests check they match.
+MINI_TRAIN = ("scene-0061", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-1077", "scene-1094",
+              "scene-1100")
+MINI_VAL = ("scene-0103", "scene-0916")
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """Arguments of :func:`make_dataset` after validation."""
+
+    scenes: int
+    samples_per_scene: int
+    seed: int
+    image_size: tuple[int, int]
+    objects_per_scene: int
+    lidar_hard_fraction: float
+    camera_hard_fraction: float
+    azimuth_steps: int
+    sweep_azimuth_steps: int
+
+
+def make_dataset(
+    out_dir: str | Path,
+    scenes: int = 2,
+    samples_per_scene: int = 3,
+    seed: int = 0,
+    image_size: tuple[int, int] = (96, 176),
+    *,
+    objects_per_scene: int = 40,
+    lidar_hard_fraction: float = 0.2,
+    camera_hard_fraction: float = 0.2,
+    azimuth_steps: int = 1084,
+    sweep_azimuth_steps: int = 361,
+    overwrite: bool = False,
+    progress: bool = False,
+) -> Path:
+    """Write a synthetic nuScenes-format dataset to ``out_dir``; returns the dataroot.
+
+    ``azimuth_steps`` per revolution for keyframes (HDL-32E at 20 Hz: ~1084),
+    ``sweep_azimuth_steps`` for the non-key sweeps. See the module docstring for
+    the layout and the extra annotation fields. Raises ``ValueError`` for
+    non-positive counts, fractions outside [0, 1] or summing above 1, an
+    unwritable ``out_dir`` or a non-empty one without ``overwrite``.
+    """
+    cfg = _validate(scenes, samples_per_scene, seed, image_size, objects_per_scene, lidar_hard_fraction,
+                    camera_hard_fraction, azimuth_steps, sweep_azimuth_steps)
+    root = _prepare(Path(out_dir), overwrite)
+    version, names, splits = scene_names(cfg.scenes)
+    tables: dict[str, list[dict]] = {name: [] for name in TABLES}
+    _static_tables(tables)
+    duration = (cfg.samples_per_scene * KEYFRAME_EVERY - 1) * LIDAR_PERIOD_US * 1e-6
+    map_size = 9.0 * duration + 2 * 100.0 + 40.0  # the longest street plus clutter and margin
+    map_token = _token(cfg.seed, "map")
+    streets = []
+    scene_iter = range(cfg.scenes)
+    if progress:
+        from tqdm import tqdm
+
+        scene_iter = tqdm(scene_iter, desc="scenes")
+    for i in scene_iter:
+        streets.append(_write_scene(root, tables, cfg, i, names[i], duration, map_size, map_token))
+    tables["map"].append({
+        "token": map_token, "log_tokens": [log["token"] for log in tables["log"]],
+        "category": "semantic_prior", "filename": f"maps/{map_token}.png",
+    })
+    _write_map(root / "maps" / f"{map_token}.png", streets, map_size)
+    table_dir = root / version
+    table_dir.mkdir(parents=True, exist_ok=True)
+    for name, rows in tables.items():
+        (table_dir / f"{name}.json").write_text(json.dumps(rows, indent=1))
+    splits["generator"] = {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.__dict__.items()}
+    (root / "splits.json").write_text(json.dumps(splits, indent=1))
+    return root
+
+
+def scene_names(n: int) -> tuple[str, list[str], dict]:
+    """Version, scene names (train scenes first) and split record for ``n`` scenes.
+
+    Up to 10 scenes: ``v1.0-mini`` with the official mini names (val: 0 scenes
+    for n = 1, 1 for 2-5, 2 for 6-10). More: ``v1.0-trainval``, 15% val.
+    """
+    if n <= 10:
+        n_val = 0 if n == 1 else (1 if n <= 5 else 2)
+        train, val = MINI_TRAIN[: n - n_val], MINI_VAL[:n_val]
+        version, split_names = "v1.0-mini", ("mini_train", "mini_val")
+    else:
+        from nuscenes.utils import splits as nus_splits
+
+        n_val = max(1, int(round(0.15 * n)))
+        if n - n_val > len(nus_splits.train) or n_val > len(nus_splits.val):
+            raise ValueError(f"scenes: at most {len(nus_splits.train) + len(nus_splits.val)} supported, got {n}")
+        train, val = nus_splits.train[: n - n_val], nus_splits.val[:n_val]
+        version, split_names = "v1.0-trainval", ("train", "val")
+    record = {"version": version, "train": list(train), "val": list(val),
+              "train_split": split_names[0], "val_split": split_names[1]}
+    return version, list(train) + list(val), record
+
+
+def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, name: str, duration: float,
+                 map_size: float, map_token: str) -> tuple[np.ndarray, float, float]:
+    """Generate one scene, write its sensor files and append its table rows.
+
+    Returns the street's global placement ``(origin (2,), heading, ego travel)`` for the map.
+    """
+    seed = cfg.seed
+    rng = np.random.default_rng([seed, index])
+    scene = sc.generate_scene(rng, duration, cfg.objects_per_scene, cfg.lidar_hard_fraction, cfg.camera_hard_fraction)
+    heading = float(rng.uniform(-np.pi, np.pi))
+    travel = scene.ego_speed * duration
+    centre = np.full(2, map_size / 2.0)
+    origin = centre - _rot2(heading) @ np.array([travel / 2.0, 0.0])
+    obj = scene.objects
+    logfile = f"synth-{seed}-{index:04d}"
+    log_token, scene_token = _token(seed, "log", index), _token(seed, "scene", index)
+    tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": "synth",
+                          "date_captured": "2026-01-01", "location": "synthetic-city"})
+    calib = _calibrations(tables, cfg, index)
+    cameras = {ch: _camera(ch, cfg.image_size) for ch in CAMERA_NAMES}
+    vis_cameras = {ch: _camera(ch, VISIBILITY_SIZE) for ch in CAMERA_NAMES}
+    use_image_for_vis = cfg.image_size[0] >= VISIBILITY_SIZE[0] and cfg.image_size[1] >= VISIBILITY_SIZE[1]
+    base_ts = BASE_TIMESTAMP_US + index * 100_000_000
+    chains: dict[str, list[dict]] = {}
+    sample_rows: list[dict] = []
+    ann_by_object: dict[int, list[dict]] = {}
+    for k in range(cfg.samples_per_scene * KEYFRAME_EVERY):
+        t = k * LIDAR_PERIOD_US * 1e-6
+        ts = base_ts + k * LIDAR_PERIOD_US
+        key = k % KEYFRAME_EVERY == KEYFRAME_EVERY - 1
+        key_index = k // KEYFRAME_EVERY
+        sample_token = _token(seed, "sample", index, key_index)
+        if key:
+            sample_rows.append({"token": sample_token, "timestamp": ts, "scene_token": scene_token})
+        ego_xy = scene.ego_xy(t)
+        lidar_pose = np.array([ego_xy[0] + LIDAR_TRANSLATION[0], ego_xy[1] + LIDAR_TRANSLATION[1],
+                               LIDAR_TRANSLATION[2], LIDAR_YAW])
+        surfaces = ss.scene_surfaces(scene, t, lidar_pose)
+        steps = cfg.azimuth_steps if key else cfg.sweep_azimuth_steps
+        points = ss.lidar_scan(np.random.default_rng([seed, index, k, 0]), ss.LidarModel(), surfaces,
+                               -LIDAR_TRANSLATION[2], lidar_pose, steps)
+        folder = "samples" if key else "sweeps"
+        filename = f"{folder}/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin"
+        _write_bytes(root / filename, points.tobytes())
+        sd_token = _token(seed, "sd", index, "LIDAR_TOP", k)
+        chains.setdefault("LIDAR_TOP", []).append(_sample_data(
+            sd_token, sample_token, calib["LIDAR_TOP"], ts, key, filename, "pcd", 0, 0))
+        tables["ego_pose"].append(_ego_pose(sd_token, ts, origin, heading, ego_xy))
+        if not key:
+            continue
+        boxes = obj.boxes_at(t)
+        in_range = np.linalg.norm(boxes[:, :2] - ego_xy, axis=1) < ANNOTATION_RANGE
+        num_pts = ss.points_in_boxes(points, ss.to_frame(boxes, lidar_pose))
+        projected = np.zeros(len(boxes), np.int64)
+        visible = np.zeros(len(boxes), np.int64)
+        for ch in CAMERA_NAMES:
+            offset = CAMERA_TIME_OFFSETS_US[ch]
+            tc = t + offset * 1e-6
+            cam_xy = scene.ego_xy(tc)
+            trans = CAMERA_RIGS[ch][0]
+            pose = np.array([cam_xy[0] + trans[0], cam_xy[1] + trans[1], trans[2], 0.0])
+            surf = ss.scene_surfaces(scene, tc, pose)
+            img_rng = np.random.default_rng([seed, index, k, 1 + CAMERA_NAMES.index(ch)])
+            image, proj, vis = ss.render(cameras[ch], surf, -trans[2], pose, img_rng, len(boxes))
+            if not use_image_for_vis:
+                occluders = surf.pattern != 20  # buildings stand behind every object
+                _, proj, vis = ss.render(vis_cameras[ch], _subset(surf, occluders), -trans[2], pose, None, len(boxes))
+            projected += proj
+            visible += vis
+            cam_file = f"samples/{ch}/{logfile}__{ch}__{ts + offset}.jpg"
+            _write_jpeg(root / cam_file, image)
+            cam_sd = _token(seed, "sd", index, ch, k)
+            chains.setdefault(ch, []).append(_sample_data(
+                cam_sd, sample_token, calib[ch], ts + offset, True, cam_file, "jpg",
+                cfg.image_size[0], cfg.image_size[1]))
+            tables["ego_pose"].append(_ego_pose(cam_sd, ts + offset, origin, heading, cam_xy))
+        fraction = np.where(projected > 0, visible / np.maximum(projected, 1), 0.0)
+        level = 1 + (fraction >= 0.4).astype(int) + (fraction >= 0.6) + (fraction >= 0.8)
+        for j in np.flatnonzero(in_range):
+            ann_by_object.setdefault(int(j), []).append(_annotation(
+                seed, index, key_index, int(j), sample_token, boxes[j], obj, origin, heading,
+                int(num_pts[j]), str(int(level[j]))))
+    _link(sample_rows)
+    tables["sample"] += sample_rows
+    for rows in chains.values():
+        _link(rows)
+        tables["sample_data"] += rows
+    category_token = {row["name"]: row["token"] for row in tables["category"]}
+    for j, anns in sorted(ann_by_object.items()):
+        _link(anns)
+        inst = _token(seed, "instance", index, j)
+        for a in anns:
+            a["instance_token"] = inst
+        tables["sample_annotation"] += anns
+        tables["instance"].append({"token": inst, "category_token": category_token[obj.category[j]],
+                                   "nbr_annotations": len(anns), "first_annotation_token": anns[0]["token"],
+                                   "last_annotation_token": anns[-1]["token"]})
+    tables["scene"].append({"token": scene_token, "log_token": log_token, "nbr_samples": len(sample_rows),
+                            "first_sample_token": sample_rows[0]["token"],
+                            "last_sample_token": sample_rows[-1]["token"], "name": name,
+                            "description": f"synthetic street, seed {seed}, ego {scene.ego_speed:.1f} m/s"})
+    return origin, heading, travel
+
+
+def _annotation(seed, index, key_index, j, sample_token, box, obj: sc.Objects, origin, heading,
+                num_pts: int, visibility: str) -> dict:
+    xy = origin + _rot2(heading) @ box[:2]
+    attribute = obj.attribute[j]
+    return {
+        "token": _token(seed, "ann", index, key_index, j),
+        "sample_token": sample_token,
+        "instance_token": "",
+        "visibility_token": visibility,
+        "attribute_tokens": [_token("attribute", attribute)] if attribute else [],
+        "translation": [float(xy[0]), float(xy[1]), float(box[2])],
+        "size": [float(box[4]), float(box[3]), float(box[5])],
+        "rotation": _yaw_quaternion(heading + box[6]),
+        "prev": "", "next": "",
+        "num_lidar_pts": num_pts,
+        "num_radar_pts": 0,
+        "dgfusion_hardness": obj.hardness[j],
+        "dgfusion_hard_kind": obj.hard_kind[j],
+    }
+
+
+def _static_tables(tables: dict) -> None:
+    """Category, attribute, visibility and sensor tables (tokens derived from names)."""
+    for i, name in enumerate(CATEGORIES):
+        tables["category"].append({"token": _token("category", name), "name": name,
+                                   "description": f"nuScenes category {name}", "index": i + 1})
+    for name in ATTRIBUTES:
+        tables["attribute"].append({"token": _token("attribute", name), "name": name,
+                                    "description": f"nuScenes attribute {name}"})
+    for token, level in VISIBILITY_LEVELS:
+        tables["visibility"].append({"token": token, "level": level,
+                                     "description": f"visibility of whole object is between {level[1:]} %"})
+    for ch in ("LIDAR_TOP",) + CAMERA_NAMES:
+        tables["sensor"].append({"token": _token("sensor", ch), "channel": ch,
+                                 "modality": "lidar" if ch == "LIDAR_TOP" else "camera"})
+
+
+def _calibrations(tables: dict, cfg: SyntheticConfig, index: int) -> dict[str, str]:
+    """One calibrated_sensor row per sensor and scene; returns channel -> token."""
+    out = {}
+    for ch in ("LIDAR_TOP",) + CAMERA_NAMES:
+        token = _token(cfg.seed, "calib", index, ch)
+        if ch == "LIDAR_TOP":
+            translation, rotation, intrinsic = list(LIDAR_TRANSLATION), _yaw_quaternion(LIDAR_YAW), []
+        else:
+            cam = _camera(ch, cfg.image_size)
+            translation = list(CAMERA_RIGS[ch][0])
+            rotation = [float(v) for v in Quaternion(matrix=cam.rotation).elements]
+            intrinsic = cam.intrinsic.tolist()
+        tables["calibrated_sensor"].append({"token": token, "sensor_token": _token("sensor", ch),
+                                            "translation": translation, "rotation": rotation,
+                                            "camera_intrinsic": intrinsic})
+        out[ch] = token
+    return out
+
+
+def _camera(channel: str, size: tuple[int, int]) -> ss.Camera:
+    """The ``channel`` camera for ``(H, W)`` images: nuScenes intrinsics scaled from 1600x900."""
+    _, yaw_deg, f, cx, cy = CAMERA_RIGS[channel]
+    h, w = size
+    sx, sy = w / 1600.0, h / 900.0
+    intrinsic = np.array([[f * sx, 0.0, cx * sx], [0.0, f * sy, cy * sy], [0.0, 0.0, 1.0]])
+    yaw = np.deg2rad(yaw_deg)
+    forward = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+    down = np.array([0.0, 0.0, -1.0])
+    return ss.Camera(intrinsic, np.stack([right, down, forward], axis=1), (h, w))
+
+
+def _subset(s: ss.Surfaces, mask: np.ndarray) -> ss.Surfaces:
+    return ss.Surfaces(s.box[mask], s.reflectivity[mask], s.lidar_pass[mask], s.contrast[mask],
+                       s.colour[mask], s.pattern[mask], s.object_index[mask])
+
+
+def _sample_data(token, sample_token, calib_token, ts, key, filename, fmt, height, width) -> dict:
+    return {"token": token, "sample_token": sample_token, "ego_pose_token": token,
+            "calibrated_sensor_token": calib_token, "timestamp": int(ts), "fileformat": fmt,
+            "is_key_frame": bool(key), "height": int(height), "width": int(width), "filename": filename,
+            "prev": "", "next": ""}
+
+
+def _ego_pose(token: str, ts: int, origin: np.ndarray, heading: float, street_xy: np.ndarray) -> dict:
+    xy = origin + _rot2(heading) @ street_xy
+    return {"token": token, "timestamp": int(ts), "rotation": _yaw_quaternion(heading),
+            "translation": [float(xy[0]), float(xy[1]), 0.0]}
+
+
+def _link(rows: list[dict]) -> None:
+    """Fill ``prev`` / ``next`` of consecutive rows."""
+    for a, b in zip(rows[:-1], rows[1:]):
+        a["next"], b["prev"] = b["token"], a["token"]
+    for r in rows:
+        r.setdefault("prev", "")
+        r.setdefault("next", "")
+
+
+def _write_map(path: Path, streets: list, size: float) -> None:
+    """Semantic prior raster: 255 on road, parking and sidewalks of every street (0.1 m per pixel)."""
+    import cv2
+
+    n = int(np.ceil(size / 0.1))
+    mask = np.zeros((n, n), np.uint8)
+    for origin, heading, travel in streets:
+        corners = np.array([[-100.0, -sc.BUILDING_Y], [travel + 100.0, -sc.BUILDING_Y],
+                            [travel + 100.0, sc.BUILDING_Y], [-100.0, sc.BUILDING_Y]])
+        xy = origin + corners @ _rot2(heading).T
+        px = np.stack([xy[:, 0] / 0.1, n - xy[:, 1] / 0.1], 1)
+        cv2.fillPoly(mask, [np.round(px).astype(np.int32)], 255)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(mask).save(path, compress_level=1)
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+
+
+def _write_jpeg(path: Path, image: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(image).save(path, format="JPEG", quality=92)
+
+
+def _token(*parts) -> str:
+    return hashlib.md5("/".join(str(p) for p in parts).encode()).hexdigest()
+
+
+def _yaw_quaternion(yaw: float) -> list[float]:
+    return [float(np.cos(yaw / 2.0)), 0.0, 0.0, float(np.sin(yaw / 2.0))]
+
+
+def _rot2(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def _validate(scenes, samples_per_scene, seed, image_size, objects_per_scene, lidar_hard_fraction,
+              camera_hard_fraction, azimuth_steps, sweep_azimuth_steps) -> SyntheticConfig:
+    for name, value in (("scenes", scenes), ("samples_per_scene", samples_per_scene),
+                        ("objects_per_scene", objects_per_scene), ("azimuth_steps", azimuth_steps),
+                        ("sweep_azimuth_steps", sweep_azimuth_steps)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+        if value <= 0:
+            raise ValueError(f"{name} must be positive, got {value}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+    if len(tuple(image_size)) != 2 or any(int(v) != v or v < 16 for v in image_size):
+        raise ValueError(f"image_size must be (H, W) ints >= 16, got {image_size!r}")
+    for name, value in (("lidar_hard_fraction", lidar_hard_fraction), ("camera_hard_fraction", camera_hard_fraction)):
+        if not 0.0 <= float(value) <= 1.0:
+            raise ValueError(f"{name} must be in [0, 1], got {value}")
+    if lidar_hard_fraction + camera_hard_fraction > 1.0:
+        raise ValueError("lidar_hard_fraction + camera_hard_fraction must not exceed 1, "
+                         f"got {lidar_hard_fraction} + {camera_hard_fraction}")
+    return SyntheticConfig(int(scenes), int(samples_per_scene), int(seed), (int(image_size[0]), int(image_size[1])),
+                           int(objects_per_scene), float(lidar_hard_fraction), float(camera_hard_fraction),
+                           int(azimuth_steps), int(sweep_azimuth_steps))
+
+
+OUTPUTS = ("samples", "sweeps", "maps", "splits.json", "v1.0-mini", "v1.0-trainval")
+
+
+def _prepare(root: Path, overwrite: bool) -> Path:
+    """Create ``root``; refuse a non-empty one unless ``overwrite`` (which removes only our outputs)."""
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"out_dir {root} exists and is not a directory")
+    if root.is_dir() and any(root.iterdir()):
+        if not overwrite:
+            raise ValueError(f"out_dir {root} is not empty; pass overwrite=True (--overwrite) to replace it")
+        for name in OUTPUTS:
+            p = root / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        probe = root / ".dgfusion_write_test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"out_dir {root} is not writable: {exc}") from exc
+    return root
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("out", type=Path, help="output dataroot")
+    parser.add_argument("--scenes", type=int, default=2)
+    parser.add_argument("--samples-per-scene", type=int, default=3, help="keyframes per scene (2 Hz)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--image-size", type=int, nargs=2, default=(96, 176), metavar=("H", "W"))
+    parser.add_argument("--objects-per-scene", type=int, default=40)
+    parser.add_argument("--lidar-hard-fraction", type=float, default=0.2)
+    parser.add_argument("--camera-hard-fraction", type=float, default=0.2)
+    parser.add_argument("--azimuth-steps", type=int, default=1084, help="per revolution, keyframes")
+    parser.add_argument("--sweep-azimuth-steps", type=int, default=361, help="per revolution, non-key sweeps")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset in OUT")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    root = make_dataset(
+        args.out, args.scenes, args.samples_per_scene, args.seed, tuple(args.image_size),
+        objects_per_scene=args.objects_per_scene, lidar_hard_fraction=args.lidar_hard_fraction,
+        camera_hard_fraction=args.camera_hard_fraction, azimuth_steps=args.azimuth_steps,
+        sweep_azimuth_steps=args.sweep_azimuth_steps, overwrite=args.overwrite, progress=not args.quiet,
+    )
+    splits = json.loads((root / "splits.json").read_text())
+    print(f"wrote {splits['version']} with {len(splits['train'])} train / {len(splits['val'])} val scenes to {root}")
+    return 0
