@@ -57,10 +57,12 @@ Every array is numpy; a record pickles as is. Files written here are a pickle of
 ``{"metadata": {"format": "dgfusion-infos", "schema": 1, "version", "split",
 "data_root_name"}, "infos": [record, ...]}``.
 
-Splits: ``train``/``val``/``test``/``mini_train``/``mini_val`` from
-``nuscenes.utils.splits`` (for ``v1.0-mini``, ``train``/``val`` mean the mini
-splits, as mmdetection3d does), ``all`` (every scene of the version), or, when the
-data root holds the synthetic generator's split file, the scene lists named there.
+Splits: ``all`` (every scene of the version); when the data root holds the
+synthetic generator's ``splits.json`` (``{"train": [scene names], "val": [...],
+"train_split": "mini_train", "val_split": "mini_val", ...}``), its scene lists (by
+key or by the devkit split name it records); otherwise ``train``/``val``/``test``/
+``mini_train``/``mini_val``/... from ``nuscenes.utils.splits`` (for ``v1.0-mini``,
+``train``/``val`` mean the mini splits, as mmdetection3d does).
 """
 
 from __future__ import annotations
@@ -69,7 +71,6 @@ import argparse
 import json
 import math
 import pickle
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -183,9 +184,11 @@ def split_scenes(data_root: str | Path, version: str, split: str, all_scene_name
             table = json.loads(split_file.read_text())
         except json.JSONDecodeError as exc:
             raise ValueError(f"split file {split_file} is not valid JSON: {exc}") from None
-        table = table.get("splits", table) if isinstance(table, dict) else table
-        if not isinstance(table, dict) or split not in table:
-            keys = sorted(table) if isinstance(table, dict) else []
+        if isinstance(table, dict):  # the devkit names of the file's splits ("mini_val") work too
+            aliases = {table.get("train_split"): "train", table.get("val_split"): "val"}
+            split = split if split in table else aliases.get(split, split)
+        if not isinstance(table, dict) or not isinstance(table.get(split), list):
+            keys = sorted(k for k, v in table.items() if isinstance(v, list)) if isinstance(table, dict) else []
             raise ValueError(f"split: {split!r} is not in split file {split_file} (has {keys})")
         return list(table[split])
     from nuscenes.utils.splits import create_splits_scenes
@@ -209,37 +212,50 @@ def create_infos(
     """Reads a nuScenes root with the devkit and returns (and optionally writes) info records.
 
     One record per keyframe of the split's scenes, scenes in table order and samples in
-    time order. ``check_files``: every referenced sensor file must exist (else
-    ``FileNotFoundError`` naming the first missing one and the count).
+    time order (read from the sample table, so truncated tables whose scene links
+    dangle still give their samples). ``check_files``: every referenced sensor file
+    must exist (else ``FileNotFoundError`` naming the first missing one).
     """
     if max_sweeps < 0:
         raise ValueError(f"max_sweeps: expected >= 0, got {max_sweeps}")
     nusc = open_nuscenes(data_root, version)
     wanted = set(split_scenes(data_root, version, split, [s["name"] for s in nusc.scene]))
-    infos = []
-    for scene in nusc.scene:
-        if scene["name"] not in wanted:
-            continue
-        token = scene["first_sample_token"]
-        while token:
-            sample = _get(nusc, "sample", token, f"scene {scene['name']}")
-            infos.append(sample_info(nusc, sample, scene["name"], max_sweeps))
-            token = sample["next"]
+    scene_order = {s["token"]: (i, s["name"]) for i, s in enumerate(nusc.scene) if s["name"] in wanted}
+    samples = sorted(
+        (s for s in nusc.sample if s["scene_token"] in scene_order),
+        key=lambda s: (scene_order[s["scene_token"]][0], s["timestamp"]),
+    )
+    check_root = Path(data_root) if check_files else None
+    infos = [sample_info(nusc, s, scene_order[s["scene_token"]][1], max_sweeps, check_root) for s in samples]
     if not infos:
         raise ValueError(f"split {split!r} of {version} in {data_root} has no samples (wanted scenes: {sorted(wanted)})")
-    if check_files:
-        check_sensor_files(infos, data_root)
     if out_path is not None:
         save_infos(infos, out_path, {"version": version, "split": split, "data_root_name": Path(data_root).name})
     return infos
 
 
-def sample_info(nusc, sample: dict, scene_name: str, max_sweeps: int = 10) -> dict[str, Any]:
-    """One info record (schema in the module docstring) for a devkit ``sample`` record."""
+def sample_info(
+    nusc, sample: dict, scene_name: str, max_sweeps: int = 10, check_root: Path | None = None
+) -> dict[str, Any]:
+    """One info record (schema in the module docstring) for a devkit ``sample`` record.
+
+    ``check_root``: when given, each sensor file must exist under it (checked as it is
+    met, the keyframe LiDAR scan first).
+    """
     where = f"sample {sample['token']}"
+
+    def checked(sd: dict) -> str:
+        if check_root is not None and not (check_root / sd["filename"]).is_file():
+            raise FileNotFoundError(
+                f"sensor file {check_root / sd['filename']} ({where}, sample_data {sd['token']}) does not exist "
+                "(check_files=False / --no-check-files writes the infos anyway)"
+            )
+        return sd["filename"]
+
     if LIDAR_CHANNEL not in sample["data"]:
         raise ValueError(f"{where} has no {LIDAR_CHANNEL} sample_data")
     lidar_sd = _get(nusc, "sample_data", sample["data"][LIDAR_CHANNEL], where)
+    lidar_path = checked(lidar_sd)
     lidar2ego, ego2global = _sensor_poses(nusc, lidar_sd)
     global2lidar = np.linalg.inv(ego2global @ lidar2ego)
     key_time = lidar_sd["timestamp"] * 1e-6
@@ -250,7 +266,7 @@ def sample_info(nusc, sample: dict, scene_name: str, max_sweeps: int = 10) -> di
         sd = _get(nusc, "sample_data", prev, f"sample_data {lidar_sd['token']} field 'prev'")
         l2e, e2g = _sensor_poses(nusc, sd)
         sweeps.append(
-            {"path": sd["filename"], "sensor2lidar": global2lidar @ e2g @ l2e, "time_lag": key_time - sd["timestamp"] * 1e-6}
+            {"path": checked(sd), "sensor2lidar": global2lidar @ e2g @ l2e, "time_lag": key_time - sd["timestamp"] * 1e-6}
         )
         lidar_sd, prev = sd, sd["prev"]
 
@@ -265,7 +281,7 @@ def sample_info(nusc, sample: dict, scene_name: str, max_sweeps: int = 10) -> di
         if intrinsics.shape != (3, 3):
             raise ValueError(f"sample_data {sd['token']} ({name}): camera_intrinsic has shape {intrinsics.shape}, expected (3, 3)")
         cams[name] = {
-            "path": sd["filename"],
+            "path": checked(sd),
             "intrinsics": intrinsics.astype(np.float64),
             "camera2lidar": camera2lidar,
             "lidar2image": lidar_to_image(intrinsics, camera2lidar),
@@ -279,7 +295,7 @@ def sample_info(nusc, sample: dict, scene_name: str, max_sweeps: int = 10) -> di
         "scene_name": scene_name,
         "timestamp": key_time,
         "lidar_token": sample["data"][LIDAR_CHANNEL],
-        "lidar_path": _get(nusc, "sample_data", sample["data"][LIDAR_CHANNEL], where)["filename"],
+        "lidar_path": lidar_path,
         "lidar2ego": lidar2ego,
         "ego2global": ego2global,
         "sweeps": sweeps,
@@ -347,23 +363,6 @@ def _annotation_fields(nusc, anns: list[dict], global2lidar: np.ndarray) -> dict
         "ann_tokens": [a["token"] for a in anns],
         "hardness": hardness,
     }
-
-
-def check_sensor_files(infos: list[dict], data_root: str | Path) -> None:
-    """Raises ``FileNotFoundError`` naming the first missing LiDAR, sweep or camera file."""
-    root = Path(data_root)
-    missing = [
-        (info["token"], rel)
-        for info in infos
-        for rel in [info["lidar_path"], *(s["path"] for s in info["sweeps"]), *(c["path"] for c in info["cams"].values())]
-        if not (root / rel).is_file()
-    ]
-    if missing:
-        token, rel = missing[0]
-        raise FileNotFoundError(
-            f"sensor file {root / rel} (sample {token}) does not exist; {len(missing)} referenced file(s) are missing "
-            f"under {root} (pass check_files=False / --no-check-files to write the infos anyway)"
-        )
 
 
 # ----------------------------------------------------------------------------- files
