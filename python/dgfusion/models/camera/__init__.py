@@ -37,7 +37,10 @@ class CameraEncoder(nn.Module):
         feats = feats.view(b, n, *feats.shape[1:])
         depth = None
         if self.cfg.use_depth_hints:
-            depth = lidar_depth_maps(batch.points, batch.lidar2image, batch.img_aug_matrix, batch.lidar_aug_matrix, self.image_size)
+            with torch.autocast(images.device.type, enabled=False):
+                depth = lidar_depth_maps(
+                    batch.points, batch.lidar2image.float(), batch.img_aug_matrix.float(), batch.lidar_aug_matrix.float(), self.image_size
+                )
         return self.vtransform(
             feats, batch.camera2lidar, batch.camera_intrinsics, batch.img_aug_matrix, batch.lidar_aug_matrix, depth
         )

@@ -154,6 +154,11 @@ class LSSTransform(nn.Module):
                 f"LSSTransform: image features {tuple(feats.shape[-2:])} do not match data.image_size "
                 f"{self.image_size} / camera.feature_stride = {self.feature_size}"
             )
-        geom = frustum_to_lidar(self.frustum, camera2lidar, camera_intrinsics, img_aug_matrix, lidar_aug_matrix)
-        bev = bev_pool(geom, self.lift(feats, depth_maps), self.cfg.xbound, self.cfg.ybound, self.cfg.zbound)
+        # Geometry and pooling stay float32 under AMP: fp16 cannot hold 60 m coordinates to a few cm.
+        with torch.autocast(feats.device.type, enabled=False):
+            geom = frustum_to_lidar(
+                self.frustum, camera2lidar.float(), camera_intrinsics.float(), img_aug_matrix.float(), lidar_aug_matrix.float()
+            )
+        frustum_feats = self.lift(feats, depth_maps).float()
+        bev = bev_pool(geom, frustum_feats, self.cfg.xbound, self.cfg.ybound, self.cfg.zbound)
         return self.downsample(bev)

@@ -189,7 +189,7 @@ class TransFusionHead(nn.Module):
         GT with label -1 is ignored; samples without GT give pure background targets.
         """
         cfg = self.cfg
-        code, logits = preds["code"], preds["cls_logits"]
+        code, logits = preds["code"].float(), preds["cls_logits"].float()  # losses in float32 under AMP
         b, p, k = logits.shape
         cls_targets = logits.new_zeros(b, p, k)
         box_targets = code.new_zeros(b, p, code.shape[-1])
@@ -216,7 +216,7 @@ class TransFusionHead(nn.Module):
         loss_bbox = ((code - box_targets).abs() * box_weights).sum() / num_pos
         heat_target = torch.stack(heat_targets)
         num_peaks = max(float(heat_target.eq(1).sum()), 1.0)
-        loss_heatmap = gaussian_focal_loss(clamp_sigmoid(preds["dense_heatmap"]), heat_target).sum() / num_peaks
+        loss_heatmap = gaussian_focal_loss(clamp_sigmoid(preds["dense_heatmap"].float()), heat_target).sum() / num_peaks
         return {
             "loss_cls": cfg.loss_cls_weight * loss_cls,
             "loss_bbox": cfg.loss_bbox_weight * loss_bbox,
@@ -228,10 +228,10 @@ class TransFusionHead(nn.Module):
         """Per sample: score = sigmoid(class logit) x heatmap score of the query, on the query's class;
         boxes with score > ``score_threshold`` and centre inside ``post_center_range`` are kept."""
         cfg = self.cfg
-        probs = preds["cls_logits"].sigmoid() * preds["query_heatmap_score"].transpose(1, 2)
+        probs = preds["cls_logits"].float().sigmoid() * preds["query_heatmap_score"].float().transpose(1, 2)
         one_hot = F.one_hot(preds["query_labels"], self.num_classes).to(probs.dtype)
         scores, labels = (probs * one_hot).max(dim=-1)
-        boxes = decode_boxes(preds["code"], self.grid)
+        boxes = decode_boxes(preds["code"].float(), self.grid)
         lo = boxes.new_tensor(cfg.post_center_range[:3])
         hi = boxes.new_tensor(cfg.post_center_range[3:])
         out = []

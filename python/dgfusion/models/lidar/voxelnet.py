@@ -47,6 +47,19 @@ def _norm(c: int) -> nn.BatchNorm1d:
     return nn.BatchNorm1d(c, eps=1e-3, momentum=0.01)
 
 
+class SparseConvBlock(nn.Module):
+    """A sparse or submanifold conv, BN and ReLU on a ``SparseConvTensor``."""
+
+    def __init__(self, conv: nn.Module, channels: int):
+        super().__init__()
+        self.conv = conv
+        self.bn = _norm(channels)
+
+    def forward(self, x):
+        x = self.conv(x)
+        return x.replace_feature(self.bn(x.features).relu())
+
+
 class SparseBasicBlock(nn.Module):
     """Residual block of two submanifold 3x3x3 convs."""
 
@@ -77,9 +90,7 @@ class VoxelNetEncoder(nn.Module):
         nz = int(round((pcr[5] - pcr[2]) / voxel_size[2]))
         self.sparse_shape = [nz + 1, ny, nx]
         base = cfg.base_channels
-        self.conv_input = spconv.SparseSequential(
-            spconv.SubMConv3d(cfg.in_channels, base, 3, padding=1, bias=False, indice_key="subm1"), _norm(base), nn.ReLU()
-        )
+        self.conv_input = SparseConvBlock(spconv.SubMConv3d(cfg.in_channels, base, 3, padding=1, bias=False, indice_key="subm1"), base)
         stages = []
         cin = base
         last = len(cfg.encoder_channels) - 1
@@ -88,22 +99,17 @@ class VoxelNetEncoder(nn.Module):
             for j, cout in enumerate(channels):
                 if j == len(channels) - 1 and i != last:
                     zp = cfg.encoder_z_paddings[i]
-                    blocks += [
-                        spconv.SparseConv3d(cin, cout, 3, stride=2, padding=(zp, 1, 1), bias=False, indice_key=f"spconv{i + 2}"),
-                        _norm(cout),
-                        nn.ReLU(),
-                    ]
+                    conv = spconv.SparseConv3d(cin, cout, 3, stride=2, padding=(zp, 1, 1), bias=False, indice_key=f"spconv{i + 2}")
+                    blocks.append(SparseConvBlock(conv, cout))
                 else:
                     if cin != cout:
                         raise ValueError(f"lidar.encoder_channels[{i}][{j}]: a residual block keeps {cin} channels, got {cout}")
                     blocks.append(SparseBasicBlock(cout, indice_key=f"subm{i + 1}"))
                 cin = cout
-            stages.append(spconv.SparseSequential(*blocks))
+            stages.append(nn.Sequential(*blocks))
         self.stages = nn.ModuleList(stages)
-        self.conv_out = spconv.SparseSequential(
-            spconv.SparseConv3d(cin, cin, (3, 1, 1), stride=(2, 1, 1), bias=False, indice_key="spconv_down2"),
-            _norm(cin),
-            nn.ReLU(),
+        self.conv_out = SparseConvBlock(
+            spconv.SparseConv3d(cin, cin, (3, 1, 1), stride=(2, 1, 1), bias=False, indice_key="spconv_down2"), cin
         )
         self.out_channels = cfg.out_channels
 
