@@ -102,32 +102,34 @@ class Hits:
     local: np.ndarray
 
 
-def intersect(dirs: np.ndarray, ray: np.ndarray, boxes: np.ndarray, box: np.ndarray) -> tuple:
+def intersect(dirs: np.ndarray, ray: np.ndarray, boxes: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Slab test of rays from the origin ``dirs[ray]`` against ``boxes[box]`` (P pairs).
 
-    Returns ``hit (P,) bool``, entry ``t (P,)``, entry face ``axis (P,)`` in 0-2 and its
-    outward ``sign (P,)``, and the entry point ``local (P, 3)`` in the box frame.
+    Returns the entry ``t (P,)`` (inf where the ray misses) and the entry face ``axis (P,)``.
     """
-    b = boxes[box]
-    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
-    d = dirs[ray]
-    o = (-(c * b[:, 0] + s * b[:, 1]), s * b[:, 0] - c * b[:, 1], -b[:, 2])
-    v = (c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2])
+    o, v = _in_box_frame(dirs, ray, boxes, box)
     near, far = [], []
     for k in range(3):
         inv = 1.0 / np.where(np.abs(v[k]) < 1e-12, 1e-12, v[k])
-        half = b[:, 3 + k] / 2.0
+        half = boxes[box, 3 + k] / 2.0
         t1, t2 = (-half - o[k]) * inv, (half - o[k]) * inv
         near.append(np.minimum(t1, t2))
         far.append(np.maximum(t1, t2))
     t_in = np.maximum(np.maximum(near[0], near[1]), near[2])
     t_out = np.minimum(np.minimum(far[0], far[1]), far[2])
     axis = np.where(near[0] == t_in, 0, np.where(near[1] == t_in, 1, 2))
-    hit = (t_out >= t_in) & (t_in > 1e-6)
-    vk = np.choose(axis, v)
-    sign = -np.sign(vk)
-    local = np.stack([o[k] + t_in * v[k] for k in range(3)], axis=1)
-    return hit, t_in, axis, sign, local
+    return np.where((t_out >= t_in) & (t_in > 1e-6), t_in, np.inf), axis
+
+
+def _in_box_frame(dirs, ray, boxes, box) -> tuple[tuple, tuple]:
+    """Ray origins ``o`` (the sensor) and directions ``v`` in each box's frame, as component tuples."""
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    ox, oy = -(c * boxes[:, 0] + s * boxes[:, 1]), s * boxes[:, 0] - c * boxes[:, 1]
+    cb, sb = c[box], s[box]
+    d = dirs[ray]
+    o = (ox[box], oy[box], -boxes[box, 2])
+    v = (cb * d[:, 0] + sb * d[:, 1], -sb * d[:, 0] + cb * d[:, 1], d[:, 2])
+    return o, v
 
 
 def nearest(dirs, ray, boxes, box, num_rays: int, keep: np.ndarray | None = None) -> tuple[Hits, np.ndarray, np.ndarray]:
@@ -138,24 +140,26 @@ def nearest(dirs, ray, boxes, box, num_rays: int, keep: np.ndarray | None = None
     """
     if keep is not None:
         ray, box = ray[keep], box[keep]
-    hit, t, axis, sign, local = intersect(dirs, ray, boxes, box)
-    ray, box, t, axis, sign, local = ray[hit], box[hit], t[hit], axis[hit], sign[hit], local[hit]
+    t, axis = intersect(dirs, ray, boxes, box)
+    hit = np.isfinite(t)
+    ray, box, t, axis = ray[hit], box[hit], t[hit], axis[hit]
     best = np.full(num_rays, np.inf)
     np.minimum.at(best, ray, t)
     win = np.flatnonzero(t == best[ray])
     owner = np.full(num_rays, -1)
     owner[ray[win]] = win  # exact ties (touching faces) keep one pair
     first = owner[owner >= 0]
+    r, bb, tf, ax = ray[first], box[first], t[first], axis[first]
+    o, v = _in_box_frame(dirs, r, boxes, bb)
+    local = np.stack([o[k] + tf * v[k] for k in range(3)], axis=1)
+    sg = -np.sign(np.choose(ax, v))
     out = Hits(np.full(num_rays, -1), np.full(num_rays, np.inf), np.zeros((num_rays, 3)), np.zeros((num_rays, 3)))
-    r, bb = ray[first], box[first]
     out.box[r] = bb
-    out.t[r] = t[first]
-    ax, sg = axis[first], sign[first]
-    yaw = boxes[bb, 6]
-    c, s = np.cos(yaw), np.sin(yaw)
+    out.t[r] = tf
+    c, s = np.cos(boxes[bb, 6]), np.sin(boxes[bb, 6])
     nx, ny = np.where(ax == 0, sg, 0.0), np.where(ax == 1, sg, 0.0)
     out.normal[r] = np.stack([c * nx - s * ny, s * nx + c * ny, np.where(ax == 2, sg, 0.0)], axis=1)
-    out.local[r] = local[first] / (boxes[bb, 3:6] / 2.0)
+    out.local[r] = local / (boxes[bb, 3:6] / 2.0)
     return out, ray, box
 
 
@@ -415,38 +419,56 @@ def shade_boxes(surfaces: Surfaces, box: np.ndarray, local: np.ndarray, normal: 
     barriers red-white stripes, cones a white band, pedestrians head/torso/legs,
     buildings windows, hedges leaf noise.
     """
-    base = surfaces.colour[box].copy()
+    rgb = surfaces.colour[box].copy()
     pattern = surfaces.pattern[box]
-    x, y, z = local[:, 0], local[:, 1], local[:, 2]
     side = np.abs(normal[:, 2]) < 0.5
-    glass = np.array([45.0, 55.0, 70.0])
-    dark = np.array([30.0, 30.0, 32.0])
-    vehicle = np.isin(pattern, [1, 2, 3, 4, 5])
-    windows = side & (((pattern == 1) & (z > 0.15) & (z < 0.8) & (np.abs(x) < 0.6))
-                      | ((pattern == 2) & (z > 0.2) & (x > 0.6))
-                      | ((pattern == 4) & (z > -0.1) & (z < 0.6)))
-    base = np.where(windows[:, None], glass, base)
-    base = np.where((vehicle & (z < -0.6))[:, None], dark, base)
-    cargo = (pattern == 2) & (x < 0.45)
-    base = np.where(cargo[:, None], 0.5 * base + 0.5 * np.array([210.0, 210.0, 215.0]), base)
-    stripes = ((pattern == 3) & (z < -0.2) & (((x + z) * 3.0) % 1.0 < 0.5)) | ((pattern == 5) & ((z * 5.0) % 1.0 < 0.2))
-    base = np.where(stripes[:, None], dark, base)
-    barrier = (pattern == 6) & (((y * 2.0 + z) * 1.5) % 1.0 < 0.5)
-    base = np.where(barrier[:, None], [215.0, 30.0, 30.0], base)
-    base = np.where(((pattern == 7) & (z < -0.1))[:, None], dark, base)
-    frame = (pattern == 8) & ~((((x * 2.5) % 1.0) < 0.35) | (((z * 2.5) % 1.0) < 0.35))
-    base = np.where(frame[:, None], [60.0, 60.0, 60.0], base)
-    base = np.where(((pattern == 9) & (z > 0.75))[:, None], [225.0, 185.0, 150.0], base)
-    base = np.where(((pattern == 9) & (z < -0.05))[:, None], [40.0, 45.0, 95.0], base)
-    base = np.where(((pattern == 10) & (z > -0.1) & (z < 0.3))[:, None], [240.0, 240.0, 240.0], base)
-    half = surfaces.box[box, 3:6] / 2.0
-    metric = local * half
-    window_grid = (pattern == 20) & side & ((metric[:, 2] % 3.0) > 1.0) & ((np.abs(metric[:, 0]) + np.abs(metric[:, 1])) % 3.0 > 1.2)
-    base = np.where(window_grid[:, None], [60.0, 70.0, 90.0], base)
-    leaves = (pattern == 22) & (np.sin(metric[:, 0] * 7.3 + metric[:, 2] * 5.1) * np.sin(metric[:, 1] * 6.7 - metric[:, 2] * 8.3) > 0.3)
-    base = np.where(leaves[:, None], base * 0.6, base)
+    metric = local * (surfaces.box[box, 3:6] / 2.0)
+    for pat in np.unique(pattern):
+        idx = np.flatnonzero(pattern == pat)
+        rgb[idx] = _texture(int(pat), rgb[idx], local[idx], metric[idx], side[idx])
     shade = 0.6 + 0.4 * np.clip(normal @ SUN, 0.0, 1.0)
-    rgb = base * shade[:, None]
-    bg = np.array(sc.BACKGROUND_RGB, float)
-    contrast = surfaces.contrast[box][:, None]
-    return bg * 0.8 + contrast * (rgb - bg * 0.8)
+    rgb *= shade[:, None]
+    bg = 0.8 * np.array(sc.BACKGROUND_RGB, float)
+    return bg + surfaces.contrast[box][:, None] * (rgb - bg)
+
+
+_GLASS = np.array([45.0, 55.0, 70.0])
+_DARK = np.array([30.0, 30.0, 32.0])
+
+
+def _texture(pattern: int, base: np.ndarray, local: np.ndarray, metric: np.ndarray, side: np.ndarray) -> np.ndarray:
+    """Paint one texture (see :data:`synthetic_scene.CLASS_SPECS` pattern ids; 20 building, 21 pole, 22 hedge)."""
+    x, y, z = local[:, 0], local[:, 1], local[:, 2]
+    out = base.copy()
+    if pattern in (1, 2, 3, 4, 5):  # vehicles: windows, then dark wheels and underbody
+        if pattern == 1:
+            out[side & (z > 0.15) & (z < 0.8) & (np.abs(x) < 0.6)] = _GLASS
+        elif pattern == 2:
+            cargo = x < 0.45
+            out[cargo] = 0.5 * out[cargo] + 0.5 * np.array([210.0, 210.0, 215.0])
+            out[side & (z > 0.2) & (x > 0.6)] = _GLASS
+        elif pattern == 3:
+            out[(z < -0.2) & (((x + z) * 3.0) % 1.0 < 0.5)] = _DARK
+        elif pattern == 4:
+            out[side & (z > -0.1) & (z < 0.6)] = _GLASS
+        else:
+            out[(z * 5.0) % 1.0 < 0.2] *= 0.6
+        out[z < -0.6] = _DARK
+    elif pattern == 6:  # barrier: red and white stripes
+        out[((y * 2.0 + z) * 1.5) % 1.0 < 0.5] = [215.0, 30.0, 30.0]
+    elif pattern == 7:  # motorcycle: dark wheels and engine
+        out[z < -0.1] = _DARK
+    elif pattern == 8:  # bicycle: a coloured frame with see-through-looking gaps
+        out[~((((x * 2.5) % 1.0) < 0.35) | (((z * 2.5) % 1.0) < 0.35))] = [60.0, 60.0, 60.0]
+    elif pattern == 9:  # pedestrian: head, clothes, trousers
+        out[z > 0.75] = [225.0, 185.0, 150.0]
+        out[z < -0.05] = [40.0, 45.0, 95.0]
+    elif pattern == 10:  # traffic cone: white band
+        out[(z > -0.1) & (z < 0.3)] = [240.0, 240.0, 240.0]
+    elif pattern == 20:  # building: a window grid on the facades
+        grid = side & ((metric[:, 2] % 3.0) > 1.0) & ((np.abs(metric[:, 0]) + np.abs(metric[:, 1])) % 3.0 > 1.2)
+        out[grid] = [60.0, 70.0, 90.0]
+    elif pattern == 22:  # hedge: leaf noise
+        leaves = np.sin(metric[:, 0] * 7.3 + metric[:, 2] * 5.1) * np.sin(metric[:, 1] * 6.7 - metric[:, 2] * 8.3) > 0.3
+        out[leaves] *= 0.6
+    return out
