@@ -65,8 +65,10 @@ def bevfusion_paper() -> DetectorConfig:
 
 
 def bevfusion_small() -> DetectorConfig:
-    """CPU-sized BEVFusion: pillars of 0.8 m in ``[-51.2, 51.2]`` (128 x 128 BEV), a narrow ResNet-10-T on
-    64 x 176 images, LSS with 1 m depth bins pooled directly on the 0.8 m grid, few channels."""
+    """CPU-sized BEVFusion: pillars of 0.8 m in ``[-51.2, 51.2]`` (128 x 128 BEV), 3 sweeps, a narrow
+    ResNet-10-T (widths 16-128) on 64 x 176 images (the synthetic 96 x 176 cameras resized and
+    bottom-cropped), LSS with 1 m depth bins pooled directly on the 0.8 m grid, 32-channel maps,
+    96 proposals."""
     cfg = DetectorConfig(name="bevfusion_small")
     cfg.voxel = VoxelConfig(
         point_cloud_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
@@ -95,7 +97,8 @@ def bevfusion_small() -> DetectorConfig:
     cfg.backbone = BevBackboneConfig(
         layer_nums=(2, 2), layer_strides=(1, 2), num_filters=(32, 64), upsample_strides=(1, 2), num_upsample_filters=(32, 32)
     )
-    cfg.head = HeadConfig(num_proposals=64, hidden_channels=32, num_heads=4, ffn_channels=64, head_conv=32)
+    # No dropout: on CPU, dropout on the (queries x H W) cross-attention weights costs as much as the attention.
+    cfg.head = HeadConfig(num_proposals=96, hidden_channels=32, num_heads=4, ffn_channels=64, head_conv=32, dropout=0.0)
     return cfg
 
 
