@@ -327,6 +327,18 @@ def test_igpe_matches_naive_algorithm_2_and_is_differentiable():
     assert igpe.point_excitation.weight.grad.abs().sum() > 0 and fl.grad.abs().sum() > 0
 
 
+def test_igpe_without_pairs_keeps_the_map_and_the_graph():
+    igpe = IGPE(camera_width=8, lidar_channels=5, grid=GRID)
+    fl = torch.randn(2, 5, H, W)
+    gen = torch.Generator().manual_seed(6)
+    li, ci = random_instances(3, 5, 2, gen), random_instances(0, 4, 2, gen)
+    li, ci = (Instances(i.features.float(), i.boxes.float(), i.scores.float(), i.labels) for i in (li, ci))
+    out = igpe(fl, [li, li], [ci, ci], [pairs_record([], [], [], li, ci)] * 2)
+    assert torch.equal(out, fl)
+    out.sum().backward()  # Point_Excitation is in the graph (zero gradient): DDP sees it used
+    assert igpe.point_excitation.weight.grad is not None
+
+
 # --------------------------------------------------------------------------- losses
 
 
@@ -367,3 +379,37 @@ def test_dipm_wrapper_matches_boxes_with_different_feature_widths():
     assert m.eip.dtype == torch.int64 and m.lidar_centres.shape == (2, 2)
     m = DifficultyAwarePairMatcher(eta=0.7, grouping=(0,) * 10)(lidar, camera)
     assert m.eip.tolist() == [[0, 0]]
+
+
+def _cosine_ddp_worker(rank: int, port: int, out: str) -> None:
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
+    try:
+        loss = CosineLoss().train()
+        a = torch.tensor([[1.0, 0.0], [1.0, 1.0]])
+        b = torch.tensor([[0.0, 2.0], [2.0, 2.0]])
+        empty = torch.zeros(0, 2)
+        first = loss(empty, empty) if rank == 0 else loss(a, b)  # only rank 1 has EIP: 0.5
+        after_first = loss.historical_max.clone()
+        second = loss(a, a) if rank == 0 else loss(empty, empty)  # rank 0: ~0, below the maximum
+        torch.save({"first": first, "after_first": after_first, "second": second, "final": loss.historical_max}, f"{out}/rank{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_historical_max_is_max_reduced_across_ranks(tmp_path):
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.spawn(_cosine_ddp_worker, args=(port, str(tmp_path)), nprocs=2, join=True)
+    r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1))
+    assert r0["after_first"] == r1["after_first"] == 0.5
+    assert r0["first"] == 0.5  # rank 0 had no EIP: it uses the reduced maximum
+    assert r0["second"] < 1e-6 and r1["second"] == 0.5
+    assert r0["final"] == r1["final"] == 0.5

@@ -112,13 +112,24 @@ def _conv_bn_relu(in_channels: int, out_channels: int) -> nn.Sequential:
 
 
 class _TaskHead(nn.Module):
-    """CenterPoint's SepHead: per output, ``convs - 1`` conv-BN-ReLU layers and a final 3x3 conv."""
+    """CenterPoint's SepHead: per output, ``convs - 1`` conv-BN-ReLU layers and a final 3x3 conv.
+
+    With ``convs == 1`` every output is a single 3x3 conv of the same input, so they
+    are one conv with the outputs' channels stacked (the same function and the same
+    default init, one kernel call instead of six).
+    """
 
     def __init__(self, channels: int, num_classes: int, convs: int) -> None:
         super().__init__()
-        outputs = (("heatmap", num_classes),) + REGRESSION_HEADS
+        self.outputs = (("heatmap", num_classes),) + REGRESSION_HEADS
+        if convs == 1:
+            self.merged = nn.Conv2d(channels, sum(n for _, n in self.outputs), 3, padding=1)
+            with torch.no_grad():
+                self.merged.bias[:num_classes] = HEATMAP_PRIOR_BIAS
+            return
+        self.merged = None
         self.branches = nn.ModuleDict()
-        for name, out_channels in outputs:
+        for name, out_channels in self.outputs:
             layers = [_conv_bn_relu(channels, channels) for _ in range(convs - 1)]
             final = nn.Conv2d(channels, out_channels, 3, padding=1)
             if name == "heatmap":
@@ -126,6 +137,9 @@ class _TaskHead(nn.Module):
             self.branches[name] = nn.Sequential(*layers, final)
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        if self.merged is not None:
+            parts = self.merged(x).split([n for _, n in self.outputs], dim=1)
+            return {name: part for (name, _), part in zip(self.outputs, parts)}
         return {name: branch(x) for name, branch in self.branches.items()}
 
 

@@ -23,6 +23,9 @@ def cosine_pair_loss(lidar: torch.Tensor, camera: torch.Tensor) -> torch.Tensor:
 class CosineLoss(nn.Module):
     """``L_Cos`` over the EIP pairs of a batch; the historical maximum when there are none.
 
+    The pairs are ``(Point_Squeeze(I_L^i), I_C^i[:C_C])`` from :class:`PGIE` (see there
+    for why); the mean runs over all EIP pairs of the batch.
+
     The maximum (starts at 0) is the buffer ``historical_max``: saved in
     checkpoints, updated in training mode only, and max-reduced across ranks when
     ``torch.distributed`` is initialised (every rank takes part in the reduction at

@@ -50,6 +50,13 @@ class PGIE(nn.Module):
     so both sets are applied in one scatter; contributions to a cell accumulate
     (line 8 writes ``F_C + ...``, line 16 ``F_C^Enh + ...``: we read both as
     accumulating into ``F_C^Enh``).
+
+    For ``L_Cos`` (the paper's ``cos(I_L^i, I_C^i)`` over EIP pairs, whose widths
+    ``S * C_L`` and ``S * C_C`` differ) the output carries the two ``C_C``-wide vectors
+    PGIE brings together: ``Point_Squeeze(I_L^i)`` and the camera instance's
+    centre-sample feature ``I_C^i[:C_C]``. The loss thus pulls the squeezed LiDAR
+    instance towards the camera instance (a modality-invariant representation) and
+    trains Point_Squeeze even when the products land on few cells.
     """
 
     def __init__(self, lidar_width: int, camera_channels: int, grid: BevGrid) -> None:
