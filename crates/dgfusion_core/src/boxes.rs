@@ -31,7 +31,7 @@ pub fn boxes_from_rows(argument: &'static str, data: &[f32], ncols: usize) -> Re
     if ncols < 7 {
         return Err(Error::invalid(argument, format!("expected at least 7 columns (x, y, z, dx, dy, dz, yaw), got {ncols}")));
     }
-    if data.len() % ncols != 0 {
+    if !data.len().is_multiple_of(ncols) {
         return Err(Error::invalid(argument, format!("buffer of {} values is not a multiple of {ncols} columns", data.len())));
     }
     Ok(data.chunks_exact(ncols).map(Box3d::from_row).collect())

@@ -172,7 +172,7 @@ fn height_overlap(a: &Box3d, b: &Box3d) -> f64 {
 /// 3D IoU from prepared footprints: BEV intersection x height overlap over the union of volumes.
 fn iou_3d_prepared(a: &Box3d, ra: &BevRect, b: &Box3d, rb: &BevRect) -> f32 {
     let h = height_overlap(a, b);
-    if !(h > 0.0) {
+    if h <= 0.0 {
         return 0.0;
     }
     let inter = intersection_area(ra, rb) * h;

@@ -69,11 +69,11 @@ pub fn nms_bev(
 /// (CenterPoint compares the squared distance `<=` its `min_radius`; pass
 /// `sqrt(min_radius)` to reproduce its configs). Distances are computed in `f64`.
 pub fn circle_nms(centers: &[f32], scores: &[f32], min_distance: f32, post_max_size: Option<usize>) -> Result<Vec<i64>> {
-    if centers.len() % 2 != 0 {
+    if !centers.len().is_multiple_of(2) {
         return Err(Error::invalid("centers", "expected (N, 2) centres"));
     }
     check_lengths("centers", centers.len() / 2, scores)?;
-    if !(min_distance >= 0.0) {
+    if min_distance.is_nan() || min_distance < 0.0 {
         return Err(Error::invalid("min_distance", format!("expected a distance >= 0, got {min_distance}")));
     }
     let order = order(scores, None)?;

@@ -54,6 +54,9 @@ impl VoxelGrid {
             }
             size[k] = size_f[k] as u64;
         }
+        if size[0].checked_mul(size[1]).and_then(|c| c.checked_mul(size[2])).is_none_or(|c| c == u64::MAX) {
+            return Err(Error::invalid("voxel_size", format!("grid of {size:?} cells has too many cells")));
+        }
         Ok(VoxelGrid { voxel_size, min: [range[0], range[1], range[2]], size_f, size })
     }
 
@@ -65,34 +68,41 @@ impl VoxelGrid {
     /// Cell `(x, y, z)` of a point, `None` when it is dropped.
     #[inline]
     pub fn cell(&self, p: &[f32]) -> Option<[u32; 3]> {
+        let (c, inside) = self.cell_unchecked(p);
+        inside.then_some(c)
+    }
+
+    /// Cell of a point (garbage when outside) and whether it is inside, without branches
+    /// (a third of a LiDAR sweep can lie outside the range, in no predictable order).
+    #[inline]
+    fn cell_unchecked(&self, p: &[f32]) -> ([u32; 3], bool) {
         let mut c = [0u32; 3];
+        let mut inside = true;
         for k in 0..3 {
             let v = (p[k] - self.min[k]) / self.voxel_size[k];
             // floor(v) in [0, n) <=> v in [0, n) for integer n; NaN fails both tests.
-            // For v >= 0 truncation is floor, which avoids a libm call.
-            if !(v >= 0.0 && v < self.size_f[k]) {
-                return None;
-            }
+            // For v >= 0 truncation is floor, which avoids a libm call (`as` saturates).
+            inside &= (v >= 0.0) & (v < self.size_f[k]);
             c[k] = v as u32;
         }
-        Some(c)
+        (c, inside)
     }
 
     /// Linear cell index `(z * ny + y) * nx + x`, or [`DROPPED`].
     #[inline]
     fn key(&self, p: &[f32]) -> u64 {
-        match self.cell(p) {
-            Some([x, y, z]) => (z as u64 * self.size[1] + y as u64) * self.size[0] + x as u64,
-            None => DROPPED,
+        let ([x, y, z], inside) = self.cell_unchecked(p);
+        let key = (z as u64 * self.size[1] + y as u64) * self.size[0] + x as u64;
+        if inside {
+            key
+        } else {
+            DROPPED
         }
     }
 
-    /// `(z, y, x)` of a linear cell index.
-    #[inline]
-    fn zyx(&self, key: u64) -> [i32; 3] {
-        let x = key % self.size[0];
-        let rest = key / self.size[0];
-        [(rest / self.size[1]) as i32, (rest % self.size[1]) as i32, x as i32]
+    /// Number of cells `nx * ny * nz` (checked to be < `u64::MAX` by [`VoxelGrid::new`]).
+    fn cells(&self) -> u64 {
+        self.size[0] * self.size[1] * self.size[2]
     }
 }
 
@@ -113,47 +123,191 @@ impl Voxels {
     }
 }
 
-/// Open-addressing (linear probing) map from linear cell index to voxel id.
-struct CellMap {
+/// A map from linear cell index to voxel id (open addressing, linear probing,
+/// load factor <= 1/2).
+trait CellMap {
+    fn with_capacity(capacity: usize) -> Self;
+    /// Prefetches the slot where `key` starts probing.
+    fn prefetch(&self, key: u64);
+    /// The voxel of `key`, or a new one from `next()` when the key is absent
+    /// (`None` from `next` leaves the key absent).
+    fn get_or_insert(&mut self, key: u64, next: impl FnOnce() -> Option<u32>) -> Option<u32>;
+}
+
+fn slots_for(capacity: usize) -> (usize, u32) {
+    let slots = (2 * capacity).next_power_of_two().max(16);
+    (slots, 64 - slots.trailing_zeros())
+}
+
+#[inline]
+fn home(key: u64, shift: u32) -> usize {
+    (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> shift) as usize
+}
+
+#[inline]
+fn prefetch_read<T>(p: *const T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch is a hint; it never faults, whatever the address.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch(p as *const i8, std::arch::x86_64::_MM_HINT_T0)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
+}
+
+/// Grids of fewer than 2^32 - 1 cells: key and voxel id share one `u64` slot, so
+/// a lookup touches one cache line.
+struct PackedMap {
+    slots: Vec<u64>,
+    shift: u32,
+}
+
+const EMPTY: u64 = u64::MAX;
+
+impl CellMap for PackedMap {
+    fn with_capacity(capacity: usize) -> Self {
+        let (n, shift) = slots_for(capacity);
+        PackedMap { slots: vec![EMPTY; n], shift }
+    }
+
+    #[inline]
+    fn prefetch(&self, key: u64) {
+        prefetch_read(self.slots.as_ptr().wrapping_add(home(key, self.shift)));
+    }
+
+    #[inline]
+    fn get_or_insert(&mut self, key: u64, next: impl FnOnce() -> Option<u32>) -> Option<u32> {
+        let mask = self.slots.len() - 1;
+        let mut i = home(key, self.shift);
+        loop {
+            let s = self.slots[i];
+            if s == EMPTY {
+                let v = next()?;
+                self.slots[i] = (key << 32) | v as u64;
+                return Some(v);
+            }
+            if s >> 32 == key {
+                return Some(s as u32);
+            }
+            i = (i + 1) & mask;
+        }
+    }
+}
+
+/// Any grid: 64-bit keys beside 32-bit voxel ids.
+struct WideMap {
     keys: Vec<u64>,
     values: Vec<u32>,
     shift: u32,
-    mask: usize,
 }
 
-impl CellMap {
-    /// A map for up to `capacity` entries at load factor <= 1/2.
+impl CellMap for WideMap {
     fn with_capacity(capacity: usize) -> Self {
-        let slots = (2 * capacity).next_power_of_two().max(16);
-        CellMap { keys: vec![DROPPED; slots], values: vec![0; slots], shift: 64 - slots.trailing_zeros(), mask: slots - 1 }
+        let (n, shift) = slots_for(capacity);
+        WideMap { keys: vec![DROPPED; n], values: vec![0; n], shift }
     }
 
-    /// The voxel of `key`, or a new one from `next()` when the key is absent
-    /// (`None` from `next` leaves the key absent).
+    #[inline]
+    fn prefetch(&self, key: u64) {
+        prefetch_read(self.keys.as_ptr().wrapping_add(home(key, self.shift)));
+    }
+
     #[inline]
     fn get_or_insert(&mut self, key: u64, next: impl FnOnce() -> Option<u32>) -> Option<u32> {
-        let mut slot = (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> self.shift) as usize;
+        let mask = self.keys.len() - 1;
+        let mut i = home(key, self.shift);
         loop {
-            let k = self.keys[slot];
+            let k = self.keys[i];
             if k == key {
-                return Some(self.values[slot]);
+                return Some(self.values[i]);
             }
             if k == DROPPED {
                 let v = next()?;
-                self.keys[slot] = key;
-                self.values[slot] = v;
+                self.keys[i] = key;
+                self.values[i] = v;
                 return Some(v);
             }
-            slot = (slot + 1) & self.mask;
+            i = (i + 1) & mask;
         }
     }
+}
+
+/// An empty vector with room for `len` values. On Linux, large buffers ask for
+/// transparent huge pages: first-touch page faults on 4 KiB pages cost more than
+/// writing the voxels themselves (6000 faults for a 24 MB buffer).
+fn buffer<T>(len: usize) -> Vec<T> {
+    let v: Vec<T> = Vec::with_capacity(len);
+    #[cfg(target_os = "linux")]
+    {
+        const HUGE: usize = 2 << 20;
+        let bytes = len * std::mem::size_of::<T>();
+        if bytes >= 2 * HUGE {
+            let start = v.as_ptr() as usize;
+            let (lo, hi) = (start.next_multiple_of(HUGE), (start + bytes) / HUGE * HUGE);
+            if hi > lo {
+                // SAFETY: [lo, hi) lies inside this vector's allocation; MADV_HUGEPAGE only
+                // changes how the kernel backs the pages and fails harmlessly when unsupported.
+                unsafe { libc::madvise(lo as *mut libc::c_void, hi - lo, libc::MADV_HUGEPAGE) };
+            }
+        }
+    }
+    v
+}
+
+/// Per voxel, in order of first point, a record `[count, point index x max_points]`
+/// (count and slots share cache lines; slot 0 is the voxel's first point).
+struct Assignment {
+    num_voxels: usize,
+    records: Vec<u32>,
+}
+
+/// How far ahead of the current point the hash slot is prefetched.
+const PREFETCH_DISTANCE: usize = 16;
+
+/// The sequential pass: input order defines voxel ids and slot order.
+fn assign<M: CellMap>(keys: &[u64], max_points: usize, max_voxels: usize) -> Assignment {
+    let stride = 1 + max_points;
+    let mut map = M::with_capacity(max_voxels);
+    let mut num_voxels = 0usize;
+    let mut records: Vec<u32> = buffer(max_voxels * stride);
+    let (mut last_key, mut last_voxel) = (DROPPED, 0usize);
+    for (i, &key) in keys.iter().enumerate() {
+        if let Some(&ahead) = keys.get(i + PREFETCH_DISTANCE) {
+            if ahead != DROPPED {
+                map.prefetch(ahead);
+            }
+        }
+        if key == DROPPED {
+            continue;
+        }
+        let voxel = if key == last_key {
+            last_voxel
+        } else {
+            let found = map.get_or_insert(key, || (num_voxels < max_voxels).then_some(num_voxels as u32));
+            let Some(v) = found else { continue };
+            let v = v as usize;
+            if v == num_voxels {
+                num_voxels += 1;
+                records.resize(records.len() + stride, 0);
+            }
+            (last_key, last_voxel) = (key, v);
+            v
+        };
+        let record = &mut records[voxel * stride..(voxel + 1) * stride];
+        let c = record[0] as usize;
+        if c < max_points {
+            record[1 + c] = i as u32;
+            record[0] += 1;
+        }
+    }
+    Assignment { num_voxels, records }
 }
 
 fn check_points(points: &[f32], num_features: usize) -> Result<usize> {
     if num_features < 3 {
         return Err(Error::invalid("points", format!("expected at least 3 feature columns (x, y, z), got {num_features}")));
     }
-    if points.len() % num_features != 0 {
+    if !points.len().is_multiple_of(num_features) {
         return Err(Error::invalid("points", format!("buffer of {} values is not a multiple of {num_features} columns", points.len())));
     }
     let n = points.len() / num_features;
@@ -165,7 +319,9 @@ fn check_points(points: &[f32], num_features: usize) -> Result<usize> {
 
 /// Linear cell index of every point (parallel; [`DROPPED`] for dropped points).
 fn cell_keys(points: &[f32], num_features: usize, grid: &VoxelGrid) -> Vec<u64> {
-    let mut keys = vec![0u64; points.len() / num_features];
+    let n = points.len() / num_features;
+    let mut keys: Vec<u64> = buffer(n);
+    keys.resize(n, 0);
     keys.par_chunks_mut(4096).zip(points.par_chunks(4096 * num_features)).for_each(|(k, p)| {
         for (key, row) in k.iter_mut().zip(p.chunks_exact(num_features)) {
             *key = grid.key(row);
@@ -185,52 +341,39 @@ pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_point
     let max_voxels = max_voxels.min(n); // never more voxels than points
     threads::install(|| {
         let keys = cell_keys(points, num_features, grid);
-
-        // Sequential pass: the input order defines voxel ids and slot order.
-        let mut map = CellMap::with_capacity(max_voxels);
-        let mut first_key: Vec<u64> = Vec::new();
-        let mut count: Vec<u32> = Vec::new();
-        let mut source: Vec<u32> = Vec::new(); // (num_voxels, max_points) point index per slot
-        let (mut last_key, mut last_voxel) = (DROPPED, 0u32);
-        for (i, &key) in keys.iter().enumerate() {
-            if key == DROPPED {
-                continue;
-            }
-            let voxel = if key == last_key {
-                last_voxel
-            } else {
-                let opened = first_key.len();
-                let found = map.get_or_insert(key, || (opened < max_voxels).then_some(opened as u32));
-                let Some(v) = found else { continue };
-                if v as usize == opened {
-                    first_key.push(key);
-                    count.push(0);
-                    source.resize(source.len() + max_points, 0);
-                }
-                (last_key, last_voxel) = (key, v);
-                v
-            };
-            let c = &mut count[voxel as usize];
-            if (*c as usize) < max_points {
-                source[voxel as usize * max_points + *c as usize] = i as u32;
-                *c += 1;
-            }
-        }
-
-        // Parallel fill: each voxel copies its own points; the rest stays zero.
-        let m = first_key.len();
+        let Assignment { num_voxels: m, records } = if grid.cells() < EMPTY >> 32 {
+            assign::<PackedMap>(&keys, max_points, max_voxels)
+        } else {
+            assign::<WideMap>(&keys, max_points, max_voxels)
+        };
+        // Parallel fill: each voxel writes its points, zeros and cell (every value
+        // written once; no separate zeroing pass).
         let stride = max_points * num_features;
-        let mut voxels = vec![0.0f32; m * stride];
-        voxels.par_chunks_mut(stride).zip(source.par_chunks(max_points)).zip(count.par_iter()).for_each(
-            |((dst, src), &c)| {
-                for (slot, &i) in src[..c as usize].iter().enumerate() {
+        let mut voxels: Vec<f32> = buffer(m * stride);
+        let mut coords = vec![0i32; m * 3];
+        voxels.spare_capacity_mut()[..m * stride]
+            .par_chunks_mut(stride)
+            .zip(coords.par_chunks_mut(3))
+            .zip(records.par_chunks(1 + max_points))
+            .for_each(|((dst, cell), record)| {
+                let c = record[0] as usize;
+                let (filled, empty) = dst.split_at_mut(c * num_features);
+                for (out, &i) in filled.chunks_exact_mut(num_features).zip(&record[1..]) {
                     let row = &points[i as usize * num_features..(i as usize + 1) * num_features];
-                    dst[slot * num_features..(slot + 1) * num_features].copy_from_slice(row);
+                    for (o, &v) in out.iter_mut().zip(row) {
+                        o.write(v);
+                    }
                 }
-            },
-        );
-        let coords: Vec<i32> = first_key.par_iter().flat_map_iter(|&k| grid.zyx(k)).collect();
-        let num_points = count.iter().map(|&c| c as i32).collect();
+                for o in empty {
+                    o.write(0.0);
+                }
+                let first = record[1] as usize;
+                let ([x, y, z], _) = grid.cell_unchecked(&points[first * num_features..(first + 1) * num_features]);
+                cell.copy_from_slice(&[z as i32, y as i32, x as i32]);
+            });
+        // SAFETY: the loop above wrote all m * stride values.
+        unsafe { voxels.set_len(m * stride) };
+        let num_points = records.chunks_exact(1 + max_points).map(|r| r[0] as i32).collect();
         Ok(Voxels { voxels, coords, num_points })
     })
 }
@@ -242,9 +385,9 @@ pub fn dynamic_voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid) -
     threads::install(|| {
         out.par_chunks_mut(3 * 4096).zip(points.par_chunks(4096 * num_features)).for_each(|(o, p)| {
             for (dst, row) in o.chunks_exact_mut(3).zip(p.chunks_exact(num_features)) {
-                if let Some([x, y, z]) = grid.cell(row) {
-                    dst.copy_from_slice(&[z as i32, y as i32, x as i32]);
-                }
+                let ([x, y, z], inside) = grid.cell_unchecked(row);
+                let keep = -(inside as i32); // all ones when inside
+                dst.copy_from_slice(&[(z as i32 & keep) | !keep, (y as i32 & keep) | !keep, (x as i32 & keep) | !keep]);
             }
         })
     });
@@ -266,7 +409,7 @@ mod tests {
             let mut c = [0i64; 3];
             for k in 0..3 {
                 let v = ((row[k] - r[k]) / vs[k]).floor();
-                if !(v >= 0.0) || v as i64 >= size[k] {
+                if v.is_nan() || v < 0.0 || v as i64 >= size[k] {
                     continue 'points;
                 }
                 c[k] = v as i64;
@@ -277,7 +420,7 @@ mod tests {
                     ids.insert(c, ids.len());
                     out.coords.extend([c[2] as i32, c[1] as i32, c[0] as i32]);
                     out.num_points.push(0);
-                    out.voxels.extend(std::iter::repeat(0.0).take(max_points * f));
+                    out.voxels.extend(std::iter::repeat_n(0.0, max_points * f));
                     ids.len() - 1
                 }
                 None => continue,

@@ -1,5 +1,149 @@
+//! Bindings of the geometry kernels: voxelisation, IoU, NMS, thread count.
+//!
+//! Inputs arrive as C-contiguous `float32` numpy arrays (the Python wrapper
+//! `dgfusion.ops.geometry` converts and validates them); the GIL is released
+//! around the kernels.
+
+use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
-pub(super) fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+use crate::boxes::boxes_from_rows;
+use crate::{iou, nms, threads, voxel};
+
+type Array<'py, T> = Bound<'py, PyArray1<T>>;
+
+/// `(rows, cols)` and the contiguous data of a 2-D array.
+fn rows<'a>(a: &'a PyReadonlyArray2<'_, f32>) -> PyResult<(usize, usize, &'a [f32])> {
+    let [n, c] = [a.shape()[0], a.shape()[1]];
+    Ok((n, c, a.as_slice()?))
+}
+
+#[pyfunction]
+#[pyo3(signature = (points, voxel_size, point_cloud_range, max_points_per_voxel, max_voxels))]
+#[allow(clippy::type_complexity)]
+fn voxelize<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f32>,
+    voxel_size: [f32; 3],
+    point_cloud_range: [f32; 6],
+    max_points_per_voxel: usize,
+    max_voxels: usize,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Array<'py, i32>)> {
+    let (_, f, data) = rows(&points)?;
+    let grid = voxel::VoxelGrid::new(voxel_size, point_cloud_range)?;
+    let out = py.detach(|| voxel::voxelize(data, f, &grid, max_points_per_voxel, max_voxels))?;
+    let m = out.num_voxels();
+    let voxels = PyArray1::from_vec(py, out.voxels).reshape([m, max_points_per_voxel, f])?;
+    let coords = PyArray1::from_vec(py, out.coords).reshape([m, 3])?;
+    Ok((voxels.into_any(), coords.into_any(), PyArray1::from_vec(py, out.num_points)))
+}
+
+#[pyfunction]
+fn dynamic_voxelize<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f32>,
+    voxel_size: [f32; 3],
+    point_cloud_range: [f32; 6],
+) -> PyResult<Bound<'py, PyAny>> {
+    let (n, f, data) = rows(&points)?;
+    let grid = voxel::VoxelGrid::new(voxel_size, point_cloud_range)?;
+    let out = py.detach(|| voxel::dynamic_voxelize(data, f, &grid))?;
+    Ok(PyArray1::from_vec(py, out).reshape([n, 3])?.into_any())
+}
+
+/// Pairwise matrix `(N, M)` of `kernel` over two box arrays.
+fn pairwise<'py>(
+    py: Python<'py>,
+    boxes_a: &PyReadonlyArray2<'py, f32>,
+    boxes_b: &PyReadonlyArray2<'py, f32>,
+    kernel: fn(&[crate::boxes::Box3d], &[crate::boxes::Box3d]) -> Vec<f32>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let (n, ca, da) = rows(boxes_a)?;
+    let (m, cb, db) = rows(boxes_b)?;
+    let a = boxes_from_rows("boxes_a", da, ca)?;
+    let b = boxes_from_rows("boxes_b", db, cb)?;
+    let out = py.detach(|| kernel(&a, &b));
+    Ok(PyArray1::from_vec(py, out).reshape([n, m])?.into_any())
+}
+
+#[pyfunction]
+fn boxes_iou_bev<'py>(py: Python<'py>, boxes_a: PyReadonlyArray2<'py, f32>, boxes_b: PyReadonlyArray2<'py, f32>) -> PyResult<Bound<'py, PyAny>> {
+    pairwise(py, &boxes_a, &boxes_b, iou::iou_bev_matrix)
+}
+
+#[pyfunction]
+fn boxes_iou_3d<'py>(py: Python<'py>, boxes_a: PyReadonlyArray2<'py, f32>, boxes_b: PyReadonlyArray2<'py, f32>) -> PyResult<Bound<'py, PyAny>> {
+    pairwise(py, &boxes_a, &boxes_b, iou::iou_3d_matrix)
+}
+
+#[pyfunction]
+fn boxes_iou_bev_aligned<'py>(
+    py: Python<'py>,
+    boxes_a: PyReadonlyArray2<'py, f32>,
+    boxes_b: PyReadonlyArray2<'py, f32>,
+) -> PyResult<Array<'py, f32>> {
+    let (_, ca, da) = rows(&boxes_a)?;
+    let (_, cb, db) = rows(&boxes_b)?;
+    let a = boxes_from_rows("boxes_a", da, ca)?;
+    let b = boxes_from_rows("boxes_b", db, cb)?;
+    let out = py.detach(|| iou::iou_bev_aligned(&a, &b))?;
+    Ok(PyArray1::from_vec(py, out))
+}
+
+#[pyfunction]
+#[pyo3(signature = (boxes, scores, iou_threshold, pre_max_size=None, post_max_size=None))]
+fn nms_bev<'py>(
+    py: Python<'py>,
+    boxes: PyReadonlyArray2<'py, f32>,
+    scores: PyReadonlyArray1<'py, f32>,
+    iou_threshold: f32,
+    pre_max_size: Option<usize>,
+    post_max_size: Option<usize>,
+) -> PyResult<Array<'py, i64>> {
+    let (_, c, data) = rows(&boxes)?;
+    let b = boxes_from_rows("boxes", data, c)?;
+    let s = scores.as_slice()?;
+    let keep = py.detach(|| nms::nms_bev(&b, s, iou_threshold, pre_max_size, post_max_size))?;
+    Ok(PyArray1::from_vec(py, keep))
+}
+
+#[pyfunction]
+#[pyo3(signature = (centers, scores, min_distance, post_max_size=None))]
+fn circle_nms<'py>(
+    py: Python<'py>,
+    centers: PyReadonlyArray2<'py, f32>,
+    scores: PyReadonlyArray1<'py, f32>,
+    min_distance: f32,
+    post_max_size: Option<usize>,
+) -> PyResult<Array<'py, i64>> {
+    let (_, c, data) = rows(&centers)?;
+    if c != 2 {
+        return Err(crate::Error::invalid("centers", format!("expected 2 columns (x, y), got {c}")).into());
+    }
+    let s = scores.as_slice()?;
+    let keep = py.detach(|| nms::circle_nms(data, s, min_distance, post_max_size))?;
+    Ok(PyArray1::from_vec(py, keep))
+}
+
+#[pyfunction]
+fn set_num_threads(n: usize) -> PyResult<()> {
+    Ok(threads::set_num_threads(n)?)
+}
+
+#[pyfunction]
+fn get_num_threads() -> usize {
+    threads::get_num_threads()
+}
+
+pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(voxelize, m)?)?;
+    m.add_function(wrap_pyfunction!(dynamic_voxelize, m)?)?;
+    m.add_function(wrap_pyfunction!(boxes_iou_bev, m)?)?;
+    m.add_function(wrap_pyfunction!(boxes_iou_3d, m)?)?;
+    m.add_function(wrap_pyfunction!(boxes_iou_bev_aligned, m)?)?;
+    m.add_function(wrap_pyfunction!(nms_bev, m)?)?;
+    m.add_function(wrap_pyfunction!(circle_nms, m)?)?;
+    m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(get_num_threads, m)?)?;
     Ok(())
 }
