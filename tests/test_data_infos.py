@@ -133,6 +133,21 @@ def test_splits_from_the_split_file(synthetic_root):
         create_infos(synthetic_root, VERSION, "nope")
 
 
+def test_devkit_splits_without_a_split_file(synthetic_root, tmp_path):
+    root = _copy_tables(synthetic_root, tmp_path)
+    (root / "splits.json").unlink()
+    # v1.0-mini: train / val mean the devkit's mini_train / mini_val scene lists.
+    from nuscenes.utils.splits import mini_train, mini_val
+
+    train = {i["scene_name"] for i in create_infos(root, VERSION, "train")}
+    val = {i["scene_name"] for i in create_infos(root, VERSION, "val")}
+    assert train and val and train <= set(mini_train) and val <= set(mini_val)
+    with pytest.raises(ValueError, match="has no samples"):
+        create_infos(root, VERSION, "test")
+    with pytest.raises(ValueError, match="unknown split 'nope'"):
+        create_infos(root, VERSION, "nope")
+
+
 def test_cli_writes_and_load_infos_reads_back(synthetic_root, tmp_path, capsys):
     out = tmp_path / "infos" / "train.pkl"
     assert cli.main(["create-infos", "--data-root", str(synthetic_root), "--version", VERSION, "--split", "train", "--out", str(out)]) == 0

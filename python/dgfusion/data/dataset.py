@@ -208,7 +208,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
             cam2lidar.append(cam["camera2lidar"])
             lidar2image.append(cam["lidar2image"])
 
-        from dgfusion.ops import voxelize  # the Rust op, imported here so workers load it lazily
+        from dgfusion.ops import voxelize  # the compiled core; dgfusion.data stays importable without it
 
         max_voxels = self.voxel.max_voxels_train if self.training else self.voxel.max_voxels_eval
         voxels, coords, num_points = voxelize(

@@ -134,6 +134,11 @@ def _labels_to_ours(labels, id_to_name: dict[int, str]) -> tuple[np.ndarray, lis
     return np.array(ours, dtype=np.int64), names
 
 
+def _label_of(instance: dict) -> int:
+    """An instance's 3D label (``bbox_label_3d``, else ``bbox_label``; -1 when neither)."""
+    return int(instance.get("bbox_label_3d", instance.get("bbox_label", -1)))
+
+
 def _mmdet3d_classes(metainfo: dict) -> dict[int, str]:
     if "categories" in metainfo:
         return {int(i): name for name, i in metainfo["categories"].items()}
@@ -162,10 +167,12 @@ def read_mmdet3d_infos(
     prefix = data_prefix or {}
     id_to_name = _mmdet3d_classes(content.get("metainfo", {}) or {})
     raw = content["data_list"]
-    all_boxes = [np.asarray([inst["bbox_3d"] for inst in r.get("instances", [])], dtype=np.float64).reshape(-1, 7) for r in raw]
+    all_boxes = [
+        np.asarray([inst["bbox_3d"][:7] for inst in r.get("instances", [])], dtype=np.float64).reshape(-1, 7) for r in raw
+    ]
     order = box_order
     if order == "auto":
-        names = [id_to_name.get(int(inst["bbox_label_3d"]), "") for r in raw for inst in r.get("instances", [])]
+        names = [id_to_name.get(_label_of(inst), "") for r in raw for inst in r.get("instances", [])]
         order = guess_box_order(np.concatenate(all_boxes) if all_boxes else np.zeros((0, 7)), names)
         if order == "legacy":
             warnings.warn(
@@ -217,7 +224,7 @@ def read_mmdet3d_infos(
             }
         instances = r.get("instances", [])
         m = len(instances)
-        labels, names = _labels_to_ours([inst["bbox_label_3d"] for inst in instances], id_to_name)
+        labels, names = _labels_to_ours([_label_of(inst) for inst in instances], id_to_name)
         velocity, velocity_valid = _velocity([inst.get("velocity", [np.nan, np.nan]) for inst in instances], m)
         num_lidar = np.array([inst.get("num_lidar_pts", -1) for inst in instances], dtype=np.int64)
         num_radar = np.array([inst.get("num_radar_pts", -1) for inst in instances], dtype=np.int64)
