@@ -185,6 +185,13 @@ def test_dangling_token_is_named(synthetic_root, tmp_path):
         create_infos(root, VERSION, "all")
 
 
+def test_sample_of_a_missing_scene_is_named(synthetic_root, tmp_path):
+    root = _copy_tables(synthetic_root, tmp_path)
+    _edit(root, "sample", lambda rows: rows[1].update(scene_token="lost-scene"))
+    with pytest.raises(ValueError, match="'scene' has no token 'lost-scene'"):
+        create_infos(root, VERSION, "train")
+
+
 def test_dangling_sweep_link_is_named(synthetic_root, tmp_path):
     root = _copy_tables(synthetic_root, tmp_path)
     _edit(root, "sample_data", lambda rows: next(r for r in rows if r["is_key_frame"] and r["prev"]).update(prev="gone"))

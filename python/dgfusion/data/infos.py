@@ -82,7 +82,7 @@ INFO_FORMAT = "dgfusion-infos"
 INFO_SCHEMA = 1
 LIDAR_CHANNEL = "LIDAR_TOP"
 HARDNESS_VALUES = ("lidar_hard", "camera_hard", "easy", "unknown")
-SPLIT_FILE_NAMES = ("splits.json",)
+SPLIT_FILE = "splits.json"  # written by dgfusion.data.synthetic
 
 RECORD_KEYS = (
     "token", "scene_name", "timestamp", "lidar_token", "lidar_path", "lidar2ego", "ego2global",
@@ -167,11 +167,8 @@ def open_nuscenes(data_root: str | Path, version: str):
 
 def find_split_file(data_root: str | Path) -> Path | None:
     """The synthetic generator's split file in ``data_root``, if any."""
-    for name in SPLIT_FILE_NAMES:
-        path = Path(data_root) / name
-        if path.is_file():
-            return path
-    return None
+    path = Path(data_root) / SPLIT_FILE
+    return path if path.is_file() else None
 
 
 def split_scenes(data_root: str | Path, version: str, split: str, all_scene_names: list[str]) -> list[str]:
@@ -220,6 +217,10 @@ def create_infos(
         raise ValueError(f"max_sweeps: expected >= 0, got {max_sweeps}")
     nusc = open_nuscenes(data_root, version)
     wanted = set(split_scenes(data_root, version, split, [s["name"] for s in nusc.scene]))
+    scene_tokens = {s["token"] for s in nusc.scene}
+    orphan = next((s for s in nusc.sample if s["scene_token"] not in scene_tokens), None)
+    if orphan is not None:
+        raise ValueError(f"nuScenes table 'scene' has no token {orphan['scene_token']!r} (referenced by sample {orphan['token']})")
     scene_order = {s["token"]: (i, s["name"]) for i, s in enumerate(nusc.scene) if s["name"] in wanted}
     samples = sorted(
         (s for s in nusc.sample if s["scene_token"] in scene_order),
