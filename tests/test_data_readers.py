@@ -191,3 +191,26 @@ def test_legacy_missing_field_names_it(tmp_path, parse_files):
     path.write_bytes(pickle.dumps(raw))
     with pytest.raises(ValueError, match=r"infos\[1\].*lidar2ego_rotation"):
         read_legacy_infos(path)
+
+
+def test_dataset_on_the_real_demo_keyframe(demo):
+    """The torch dataset reads the real scan and 1600 x 900 images through the mmdet3d records."""
+    import torch
+
+    from dgfusion.data import DataConfig, NuScenesDataset, VoxelConfig
+    from dgfusion.data.augment import project_points
+
+    records, _, root = demo
+    ds = NuScenesDataset(records, root, DataConfig(num_sweeps=10, cbgs=False), VoxelConfig(), training=False)
+    s = ds[0]
+    assert s.images.shape == (6, 3, 256, 704)
+    # BEVFusion's evaluation transform of a 1600 x 900 image: scale 0.465, crop (20, 162).
+    np.testing.assert_allclose(s.img_aug_matrix[0, :2].numpy(), [[0.465, 0, 0, -20], [0, 418 / 900, 0, -162]], atol=1e-4)
+    assert torch.all(s.points[:, 4] == 0) and s.meta["num_sweeps_used"] == 0  # no sweeps in the fixture
+    assert len(s.points) <= 34688 and len(s.voxels) > 1000
+    # Boxes ahead of the car project into the augmented CAM_FRONT image (the demo has pedestrians there).
+    k = 0  # CAM_FRONT
+    centres = project_points(s.gt_boxes[:, :3].numpy(), s.lidar2image[k].numpy(), s.img_aug_matrix[k].numpy(), np.eye(4))
+    visible = (centres[:, 2] > 1) & (centres[:, 0] > 0) & (centres[:, 0] < 704) & (centres[:, 1] > 0) & (centres[:, 1] < 256)
+    assert visible.sum() >= 5
+    assert len(s.gt_boxes) == int(((records[0]["gt_labels"] >= 0) & (np.abs(records[0]["gt_boxes"][:, :2]) < 54).all(axis=1)).sum())
