@@ -13,8 +13,9 @@ Per item (all in numpy, then torch):
 2. Boxes: labels -1 dropped; in training, with ``use_valid_flag``, boxes without
    LiDAR or radar points dropped (mmdetection3d / BEVFusion).
 3. Training: the LiDAR augmentation (:mod:`dgfusion.data.augment`) moves points and
-   boxes; then points and boxes outside the point cloud range (BEV x/y for boxes,
-   as mmdetection3d's ``ObjectRangeFilter``) are dropped.
+   boxes. Then (training and evaluation) points outside the point cloud range, and
+   boxes whose centre is outside its BEV extent (mmdetection3d's ``ObjectRangeFilter``),
+   are dropped.
 4. Images: the six cameras of :data:`~dgfusion.conventions.CAMERA_NAMES` (in that
    order) loaded with PIL as RGB, resized/cropped (and in training flipped/rotated)
    to ``image_size``, scaled to [0, 1] and normalised with the ImageNet mean/std.
