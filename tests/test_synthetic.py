@@ -133,12 +133,14 @@ def test_num_lidar_pts_counts_points_inside_boxes_in_sensor_frame(nusc, dataroot
     assert checked > 50
 
 
-def test_same_arguments_give_same_bytes(dataroot, tmp_path):
-    again = synthetic.make_dataset(tmp_path / "again", **ARGS)
-    assert _digest(again) == _digest(dataroot)
-    other = synthetic.make_dataset(tmp_path / "other", **{**ARGS, "seed": 4, "scenes": 1, "samples_per_scene": 1})
-    assert (other / "v1.0-mini" / "sample_annotation.json").read_bytes() != (
-        dataroot / "v1.0-mini" / "sample_annotation.json").read_bytes()
+def test_same_arguments_give_same_bytes(tmp_path):
+    small = dict(scenes=2, samples_per_scene=1, seed=5, image_size=(48, 88), objects_per_scene=16)
+    first = synthetic.make_dataset(tmp_path / "a", **small)
+    again = synthetic.make_dataset(tmp_path / "b", **small)
+    assert _digest(again) == _digest(first)
+    other = synthetic.make_dataset(tmp_path / "c", **{**small, "seed": 6})
+    table = Path("v1.0-mini") / "sample_annotation.json"
+    assert (other / table).read_bytes() != (first / table).read_bytes()
 
 
 def test_hard_fractions_are_exact_per_scene():

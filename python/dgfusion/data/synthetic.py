@@ -41,12 +41,12 @@ image size if larger). Two extra fields, ignored by the devkit:
   LiDAR, clear in the images) or ``"camera_hard"`` (dense points, hard to see in
   the images); a property of the instance, the same on all its annotations.
 - ``dgfusion_hard_kind``: ``"none"``; for lidar_hard ``"distant"`` (a vehicle
-  36-46 m ahead/behind keeping the ego's speed), ``"small"`` (0.55-0.7 x the class
+  36-46 m ahead/behind keeping the ego's speed), ``"small"`` (0.65-0.8 x the class
   size; pedestrians become ``human.pedestrian.child``) or ``"dark"`` (reflectivity
-  0.002-0.008: few or no returns, normal appearance); for camera_hard ``"dim"``
+  0.003-0.01: few or no returns, normal appearance); for camera_hard ``"dim"``
   (12-25% contrast against the road colour) or ``"occluded"`` (a standing
   pedestrian or parked bicycle behind a foliage hedge: the cameras see leaves,
-  75% of the LiDAR beams pass through the gaps).
+  85% of the LiDAR beams pass through its gaps).
 
 Exactly ``round(fraction * objects_per_scene)`` objects per scene get each hard
 label (a few may fail to find room and be dropped). Instances with 0 points are
@@ -138,7 +138,7 @@ def make_dataset(
     seed: int = 0,
     image_size: tuple[int, int] = (96, 176),
     *,
-    objects_per_scene: int = 40,
+    objects_per_scene: int = 32,
     lidar_hard_fraction: float = 0.2,
     camera_hard_fraction: float = 0.2,
     azimuth_steps: int = 1084,
@@ -503,7 +503,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples-per-scene", type=int, default=3, help="keyframes per scene (2 Hz)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--image-size", type=int, nargs=2, default=(96, 176), metavar=("H", "W"))
-    parser.add_argument("--objects-per-scene", type=int, default=40)
+    parser.add_argument("--objects-per-scene", type=int, default=32)
     parser.add_argument("--lidar-hard-fraction", type=float, default=0.2)
     parser.add_argument("--camera-hard-fraction", type=float, default=0.2)
     parser.add_argument("--azimuth-steps", type=int, default=1084, help="per revolution, keyframes")

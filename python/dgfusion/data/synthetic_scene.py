@@ -196,12 +196,12 @@ def _propose(rng, name: str, hard: str, ego_speed: float, length: float, near_pa
             options.append("small")
         kind = options[rng.integers(len(options))]
     elif hard == "camera_hard":
-        kind = "occluded" if name in ("pedestrian", "bicycle") and rng.random() < 0.5 else "dim"
+        kind = "occluded" if name in ("pedestrian", "bicycle") and rng.random() < 0.7 else "dim"
 
     lwh = np.array(spec.lwh) * rng.uniform(0.9, 1.1, 3)
     category = spec.category
     if kind == "small":
-        lwh = lwh * rng.uniform(0.55, 0.7)
+        lwh = lwh * rng.uniform(0.65, 0.8)
         if name == "pedestrian":
             category = "human.pedestrian.child"
     # Where along the street the object is at mid-scene.
@@ -215,7 +215,7 @@ def _propose(rng, name: str, hard: str, ego_speed: float, length: float, near_pa
         y, speed, yaw = EGO_LANE_Y, ego_speed, 0.0
         x_mid = ego_speed * 0.5 * (length / ego_speed) + side * gap
         attribute = "vehicle.moving"
-    elif name in ("car", "truck", "bus", "motorcycle") and rng.random() < 0.55:
+    elif name in ("car", "truck", "bus", "motorcycle") and rng.random() < 0.65:
         lane = rng.choice([-5.25, 1.75, 5.25])
         speed = rng.uniform(4.0, 10.0)
         yaw = 0.0 if lane < 0 else np.pi
@@ -229,27 +229,30 @@ def _propose(rng, name: str, hard: str, ego_speed: float, length: float, near_pa
         y = side * rng.uniform(ROAD_HALF_WIDTH - 0.7, ROAD_HALF_WIDTH + 0.4)
         yaw = np.pi / 2 + rng.normal(0.0, 0.05) if name == "barrier" else rng.uniform(-np.pi, np.pi)
     elif name == "bicycle":
-        if rng.random() < 0.5:
-            y, speed, yaw, attribute = side * 12.0, rng.uniform(3.0, 5.5), 0.0 if side < 0 else np.pi, "cycle.with_rider"
+        if rng.random() < 0.5 and kind != "occluded":
+            # Cyclists ride at the outer edge of the outer lanes.
+            y, speed, yaw, attribute = side * 6.3, rng.uniform(3.0, 5.5), 0.0 if side < 0 else np.pi, "cycle.with_rider"
             lwh[2] = max(lwh[2], 1.6)  # the rider is inside the box
         else:
-            y, yaw, attribute = side * rng.uniform(10.0, 11.8), rng.uniform(-np.pi, np.pi), "cycle.without_rider"
-    else:  # pedestrian
-        y = side * rng.uniform(SIDEWALK[0] + 0.5, SIDEWALK[1] - 0.4)
-        if rng.random() < 0.6 and kind != "occluded":
-            speed = rng.uniform(0.8, 1.7)
-            yaw = 0.0 if rng.random() < 0.5 else np.pi
-            attribute = "pedestrian.moving"
-        else:
-            yaw = rng.uniform(-np.pi, np.pi)
-            attribute = "pedestrian.standing"
+            y, yaw, attribute = side * rng.uniform(9.8, 11.8), rng.uniform(-np.pi, np.pi), "cycle.without_rider"
+    else:  # pedestrian: crossing the street, walking or standing on the sidewalk
+        u = rng.random()
         if kind == "occluded":
             y = side * rng.uniform(SIDEWALK[0] + 1.2, SIDEWALK[1] - 0.4)
-    if kind == "occluded" and speed > 0.0:
-        return None
+            yaw, attribute = rng.uniform(-np.pi, np.pi), "pedestrian.standing"
+        elif u < 0.3:
+            y, speed, yaw = rng.uniform(-6.0, 6.0), rng.uniform(0.8, 1.6), side * np.pi / 2
+            attribute = "pedestrian.moving"
+        elif u < 0.7:
+            y, speed, yaw = side * rng.uniform(SIDEWALK[0] + 0.4, SIDEWALK[1] - 0.4), rng.uniform(0.8, 1.7), rng.choice([0.0, np.pi])
+            attribute = "pedestrian.moving"
+        else:
+            y, yaw = side * rng.uniform(SIDEWALK[0] + 0.1, SIDEWALK[1] - 0.4), rng.uniform(-np.pi, np.pi)
+            attribute = "pedestrian.standing"
 
     velocity = speed * np.array([np.cos(yaw), np.sin(yaw)])
-    x0 = x_mid - velocity[0] * 0.5 * (length / ego_speed)
+    duration = length / ego_speed
+    x0, y = x_mid - velocity[0] * 0.5 * duration, y - velocity[1] * 0.5 * duration
     box = np.array([x0, y, lwh[2] / 2.0, lwh[0], lwh[1], lwh[2], _wrap(yaw)])
     return {
         "box": box,
@@ -268,7 +271,7 @@ def _surface(rng, spec: ClassSpec, kind: str) -> dict:
     colour = np.clip(np.array(spec.colour, float) + rng.normal(0.0, 12.0, 3), 0.0, 255.0)
     reflectivity = spec.reflectivity * rng.uniform(0.8, 1.2)
     if kind == "dark":
-        reflectivity = rng.uniform(0.002, 0.008)
+        reflectivity = rng.uniform(0.003, 0.01)
     contrast = rng.uniform(0.12, 0.25) if kind == "dim" else 1.0
     return {"reflectivity": reflectivity, "colour": colour, "pattern": spec.pattern, "contrast": contrast}
 
@@ -320,7 +323,7 @@ def _with_hedges(clutter: Clutter, hedges: list[np.ndarray]) -> Clutter:
         np.concatenate([clutter.reflectivity, np.full(k, 0.3)]),
         np.concatenate([clutter.colour, np.tile([[45.0, 110.0, 40.0]], (k, 1))]),
         np.concatenate([clutter.pattern, np.full(k, 22)]),
-        np.concatenate([clutter.lidar_pass, np.full(k, 0.75)]),
+        np.concatenate([clutter.lidar_pass, np.full(k, 0.85)]),
     )
 
 
