@@ -186,6 +186,12 @@ def test_bad_info_files(tmp_path, demo):
 def test_legacy_missing_field_names_it(tmp_path, parse_files):
     with (parse_files[0] / "legacy_v0.x" / "nus_info.pkl").open("rb") as f:
         raw = pickle.load(f)
+    for cam in raw["infos"][0]["cams"].values():  # BEVFusion's name of the same matrix
+        cam["camera_intrinsics"] = cam.pop("cam_intrinsic")
+    path = tmp_path / "bevfusion.pkl"
+    path.write_bytes(pickle.dumps(raw))
+    for name, cam in read_legacy_infos(path)[0]["cams"].items():
+        np.testing.assert_array_equal(cam["lidar2image"], parse_files[3][0]["cams"][name]["lidar2image"])
     del raw["infos"][1]["lidar2ego_rotation"]
     path = tmp_path / "legacy.pkl"
     path.write_bytes(pickle.dumps(raw))

@@ -298,7 +298,8 @@ def read_legacy_infos(path: str | Path) -> list[dict[str, Any]]:
 
     ``gt_boxes`` ``(N, 7)`` ``[x, y, z, w, l, h, -yaw - pi/2]`` (z centre), ``gt_velocity``
     ``(N, 2)`` LiDAR frame, ``gt_names`` detection names, quaternion poses, sweeps and
-    cameras with ``sensor2lidar_rotation`` / ``_translation`` (``p_lidar = R p + t``),
+    cameras with ``sensor2lidar_rotation`` / ``_translation`` (``p_lidar = R p + t``) and
+    ``cam_intrinsic`` (mmdetection3d v0.x; BEVFusion calls it ``camera_intrinsics``),
     timestamps in microseconds.
     """
     content = read_pickle(path)
@@ -337,7 +338,7 @@ def _legacy_record(r: dict, where: str) -> dict:
         if cam is None:
             continue
         camera2lidar = _rigid(cam["sensor2lidar_rotation"], cam["sensor2lidar_translation"])
-        intrinsics = np.asarray(cam["cam_intrinsic"], dtype=np.float64)
+        intrinsics = np.asarray(cam["cam_intrinsic"] if "cam_intrinsic" in cam else cam["camera_intrinsics"], dtype=np.float64)
         cams[name] = {
             "path": relative_path(cam["data_path"]),
             "intrinsics": intrinsics,
