@@ -80,10 +80,12 @@ def sample_bev(bev: torch.Tensor, xy: torch.Tensor, grid: BevGrid) -> torch.Tens
 
     ``grid_sample`` with ``align_corners=False`` on :meth:`BevGrid.to_grid_sample`
     coordinates: a cell centre returns that cell's value; outside the map the map
-    is zero-padded.
+    is zero-padded. Half-precision maps are sampled in float32 (as autocast does), so
+    the coordinates never lose precision; float64 stays float64.
     """
-    g = grid.to_grid_sample(xy.to(bev.dtype)).view(1, 1, -1, 2)
-    out = F.grid_sample(bev.unsqueeze(0), g, mode="bilinear", padding_mode="zeros", align_corners=False)
+    dtype = torch.float64 if bev.dtype == torch.float64 else torch.float32
+    g = grid.to_grid_sample(xy.to(dtype)).view(1, 1, -1, 2)
+    out = F.grid_sample(bev.unsqueeze(0).to(dtype), g, mode="bilinear", padding_mode="zeros", align_corners=False)
     return out.view(bev.shape[0], -1).t()
 
 
