@@ -143,6 +143,16 @@ def test_same_arguments_give_same_bytes(tmp_path):
     assert (other / table).read_bytes() != (first / table).read_bytes()
 
 
+def test_scene_names_follow_the_devkit_splits():
+    version, names, record = synthetic.scene_names(6)
+    assert version == "v1.0-mini" and record["val"] == list(nus_splits.mini_val) and len(record["train"]) == 4
+    assert synthetic.scene_names(1)[2]["val"] == []
+    version, names, record = synthetic.scene_names(20)
+    assert version == "v1.0-trainval" and (record["train_split"], record["val_split"]) == ("train", "val")
+    assert len(record["val"]) == 3 and set(record["val"]) <= set(nus_splits.val)
+    assert set(record["train"]) <= set(nus_splits.train) and names == record["train"] + record["val"]
+
+
 def test_hard_fractions_are_exact_per_scene():
     rng = np.random.default_rng(0)
     scene = sc.generate_scene(rng, 4.95, 40, 0.25, 0.15)

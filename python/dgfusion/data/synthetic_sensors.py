@@ -186,9 +186,10 @@ def lidar_scan(rng: np.random.Generator, model: LidarModel, surfaces: Surfaces, 
                street_pose: np.ndarray, azimuth_steps: int) -> np.ndarray:
     """One revolution: ``(P, 5)`` float32 points ``x, y, z, intensity (0-255), ring`` in the sensor frame.
 
-    Rays hit the nearest surface (box or ground); each return is kept with a
-    probability growing with reflectivity times incidence cosine and falling
-    with range squared beyond 30 m, which is what makes dark objects holes.
+    Rays hit the nearest surface (box or ground); each return is kept with
+    probability ``reflectivity * (0.2 + 0.8 cos(incidence)) / 0.02``, falling with
+    range squared beyond 30 m (clipped to [0, 1]), which is what makes dark
+    objects (reflectivity < 0.01) holes.
     ``street_pose = (x, y, z, yaw)`` of the sensor locates ground hits on the
     street for their reflectivity (lane markings are bright).
     """
@@ -211,7 +212,7 @@ def lidar_scan(rng: np.random.Generator, model: LidarModel, surfaces: Surfaces, 
     ground_pts = dirs * np.where(np.isfinite(t_ground), t_ground, 0.0)[:, None]
     street_xy = _to_street(ground_pts[:, :2], street_pose)
     reflectivity = np.where(on_box, reflectivity, ground_reflectivity(street_xy))
-    p_return = np.clip(reflectivity * cos_inc / (0.02 * np.maximum(1.0, (t / 30.0) ** 2)), 0.0, 1.0)
+    p_return = np.clip(reflectivity * (0.2 + 0.8 * cos_inc) / (0.02 * np.maximum(1.0, (t / 30.0) ** 2)), 0.0, 1.0)
     valid &= rng.random(len(t)) < p_return
     r = t[valid] + rng.normal(0.0, model.range_noise, int(valid.sum()))
     xyz = dirs[valid] * r[:, None]
