@@ -68,7 +68,7 @@ def bevfusion_small() -> DetectorConfig:
     """CPU-sized BEVFusion: pillars of 0.8 m in ``[-51.2, 51.2]`` (128 x 128 BEV), 3 sweeps, a narrow
     ResNet-10-T (widths 16-128) on 64 x 176 images (the synthetic 96 x 176 cameras resized and
     bottom-cropped), LSS with 1 m depth bins pooled directly on the 0.8 m grid, 32-channel maps,
-    96 proposals."""
+    96 proposals; BatchNorm momentum 0.1 so that short runs evaluate well."""
     cfg = DetectorConfig(name="bevfusion_small")
     cfg.voxel = VoxelConfig(
         point_cloud_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
@@ -78,7 +78,9 @@ def bevfusion_small() -> DetectorConfig:
         max_voxels_eval=16384,
     )
     cfg.data = DataConfig(num_sweeps=3, image_size=(64, 176))
-    cfg.lidar = LidarEncoderConfig(type="pillars", in_channels=5, out_channels=32, output_stride=1, pfn_channels=32)
+    cfg.lidar = LidarEncoderConfig(
+        type="pillars", in_channels=5, out_channels=32, output_stride=1, pfn_channels=32, norm_momentum=0.1
+    )
     cfg.camera = CameraEncoderConfig(
         backbone="resnet10t",
         backbone_kwargs={"channels": [16, 32, 64, 128], "stem_width": 16},
@@ -95,7 +97,12 @@ def bevfusion_small() -> DetectorConfig:
     )
     cfg.fuser = FuserConfig(out_channels=32)
     cfg.backbone = BevBackboneConfig(
-        layer_nums=(2, 2), layer_strides=(1, 2), num_filters=(32, 64), upsample_strides=(1, 2), num_upsample_filters=(32, 32)
+        layer_nums=(2, 2),
+        layer_strides=(1, 2),
+        num_filters=(32, 64),
+        upsample_strides=(1, 2),
+        num_upsample_filters=(32, 32),
+        norm_momentum=0.1,
     )
     # No dropout: on CPU, dropout on the (queries x H W) cross-attention weights costs as much as the attention.
     cfg.head = HeadConfig(num_proposals=96, hidden_channels=32, num_heads=4, ffn_channels=64, head_conv=32, dropout=0.0)

@@ -8,8 +8,8 @@ from torch import nn
 from dgfusion.models.config import BevBackboneConfig
 
 
-def _bn(c: int) -> nn.BatchNorm2d:
-    return nn.BatchNorm2d(c, eps=1e-3, momentum=0.01)
+def _bn(c: int, momentum: float) -> nn.BatchNorm2d:
+    return nn.BatchNorm2d(c, eps=1e-3, momentum=momentum)
 
 
 class SECOND(nn.Module):
@@ -18,11 +18,11 @@ class SECOND(nn.Module):
     def __init__(self, in_channels: int, cfg: BevBackboneConfig):
         super().__init__()
         stages = []
-        cin = in_channels
+        cin, m = in_channels, cfg.norm_momentum
         for num, stride, cout in zip(cfg.layer_nums, cfg.layer_strides, cfg.num_filters):
-            layers: list[nn.Module] = [nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False), _bn(cout), nn.ReLU(inplace=True)]
+            layers: list[nn.Module] = [nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False), _bn(cout, m), nn.ReLU(inplace=True)]
             for _ in range(num):
-                layers += [nn.Conv2d(cout, cout, 3, padding=1, bias=False), _bn(cout), nn.ReLU(inplace=True)]
+                layers += [nn.Conv2d(cout, cout, 3, padding=1, bias=False), _bn(cout, m), nn.ReLU(inplace=True)]
             stages.append(nn.Sequential(*layers))
             cin = cout
         self.stages = nn.ModuleList(stages)
@@ -41,7 +41,7 @@ class SECONDFPN(nn.Module):
     def __init__(self, cfg: BevBackboneConfig):
         super().__init__()
         self.deblocks = nn.ModuleList(
-            nn.Sequential(nn.ConvTranspose2d(cin, cout, s, stride=s, bias=False), _bn(cout), nn.ReLU(inplace=True))
+            nn.Sequential(nn.ConvTranspose2d(cin, cout, s, stride=s, bias=False), _bn(cout, cfg.norm_momentum), nn.ReLU(inplace=True))
             for cin, cout, s in zip(cfg.num_filters, cfg.num_upsample_filters, cfg.upsample_strides)
         )
         self.out_channels = sum(cfg.num_upsample_filters)

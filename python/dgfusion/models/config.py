@@ -34,6 +34,9 @@ class LidarEncoderConfig:
     base_channels: int = 16
     # pillars
     pfn_channels: int = 64
+    # BatchNorm momentum (OpenPCDet / mmdetection3d: 0.01); short CPU runs want 0.1 so that the
+    # running statistics used in eval mode catch up within a few hundred steps.
+    norm_momentum: float = 0.01
 
 
 @dataclass
@@ -76,6 +79,7 @@ class BevBackboneConfig:
     num_filters: tuple[int, ...] = (128, 256)
     upsample_strides: tuple[int, ...] = (1, 2)
     num_upsample_filters: tuple[int, ...] = (256, 256)
+    norm_momentum: float = 0.01  # BatchNorm momentum, see LidarEncoderConfig.norm_momentum
 
 
 @dataclass

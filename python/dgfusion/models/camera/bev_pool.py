@@ -15,13 +15,12 @@ def grid_shape(xbound, ybound, zbound) -> tuple[int, int, int]:
     return tuple(int(round((b[1] - b[0]) / b[2])) for b in (zbound, ybound, xbound))  # type: ignore[return-value]
 
 
-def bev_cell_indices(geom: torch.Tensor, xbound, ybound, zbound) -> tuple[torch.Tensor, torch.Tensor]:
-    """Linear cell index of every frustum point and which points fall inside the grid.
+def bev_cell_indices(geom: torch.Tensor, xbound, ybound, zbound) -> torch.Tensor:
+    """Linear cell index of every frustum point, ``B * nz * ny * nx`` (one spare slot) for points outside.
 
-    ``geom (B, ..., 3)`` metric LiDAR-frame ``(x, y, z)``. Returns ``linear (K,)``
-    int64 indices into a ``(B, nz, ny, nx)`` grid (cell ``i`` along an axis covers
-    ``[min + i step, min + (i + 1) step)``) and ``kept (B * prod(...),)`` bool over the
-    flattened points, ``K = kept.sum()``.
+    ``geom (B, ..., 3)`` metric LiDAR-frame ``(x, y, z)``. Returns ``(B * prod(...),)``
+    int64 indices into a flattened ``(B, nz, ny, nx)`` grid; cell ``i`` along an axis
+    covers ``[min + i step, min + (i + 1) step)``.
     """
     nz, ny, nx = grid_shape(xbound, ybound, zbound)
     b = geom.shape[0]
@@ -31,10 +30,9 @@ def bev_cell_indices(geom: torch.Tensor, xbound, ybound, zbound) -> tuple[torch.
     cells = torch.floor((pts - lower) / step).long()  # (B, P, 3) ix, iy, iz
     size = torch.tensor([nx, ny, nz], device=pts.device)
     inside = ((cells >= 0) & (cells < size)).all(dim=-1)
-    batch = torch.arange(b, device=pts.device).view(b, 1).expand_as(inside)
+    batch = torch.arange(b, device=pts.device).view(b, 1)
     linear = ((batch * nz + cells[..., 2]) * ny + cells[..., 1]) * nx + cells[..., 0]
-    kept = inside.reshape(-1)
-    return linear.reshape(-1)[kept], kept
+    return torch.where(inside, linear, b * nz * ny * nx).reshape(-1)
 
 
 def bev_pool(geom: torch.Tensor, feats: torch.Tensor, xbound, ybound, zbound) -> torch.Tensor:
@@ -43,14 +41,15 @@ def bev_pool(geom: torch.Tensor, feats: torch.Tensor, xbound, ybound, zbound) ->
     ``geom (B, ..., 3)`` LiDAR-frame points, ``feats (B, ..., C)`` with the same
     leading shape. Returns ``(B, nz * C, ny, nx)`` (z slices stacked along channels,
     z-major as BEVFusion); row = y cell, column = x cell (the :class:`BevGrid` layout).
+    Points outside the bounds land in a spare slot that is dropped, which avoids
+    gathering the (large) kept features first.
     """
     nz, ny, nx = grid_shape(xbound, ybound, zbound)
     b, c = geom.shape[0], feats.shape[-1]
     if feats.shape[:-1] != geom.shape[:-1]:
         raise ValueError(f"bev_pool: feats {tuple(feats.shape)} and geom {tuple(geom.shape)} leading shapes differ")
     with torch.no_grad():
-        linear, kept = bev_cell_indices(geom, xbound, ybound, zbound)
-        kept_idx = kept.nonzero().squeeze(1)
-    src = feats.reshape(-1, c).index_select(0, kept_idx)
-    out = feats.new_zeros(b * nz * ny * nx, c).index_add(0, linear, src)
+        linear = bev_cell_indices(geom, xbound, ybound, zbound)
+    cells = b * nz * ny * nx
+    out = feats.new_zeros(cells + 1, c).index_add(0, linear, feats.reshape(-1, c))[:cells]
     return out.view(b, nz, ny, nx, c).permute(0, 1, 4, 2, 3).reshape(b, nz * c, ny, nx)

@@ -37,10 +37,10 @@ def decorate_pillar_points(
 class PillarFeatureNet(nn.Module):
     """Linear + BN + ReLU per decorated point, max over the pillar: ``(M, P, C_in) -> (M, C)``."""
 
-    def __init__(self, in_channels: int, out_channels: int):
+    def __init__(self, in_channels: int, out_channels: int, momentum: float = 0.01):
         super().__init__()
         self.linear = nn.Linear(in_channels, out_channels, bias=False)
-        self.norm = nn.BatchNorm1d(out_channels, eps=1e-3, momentum=0.01)
+        self.norm = nn.BatchNorm1d(out_channels, eps=1e-3, momentum=momentum)
 
     def forward(self, feats: torch.Tensor) -> torch.Tensor:
         x = self.linear(feats)
@@ -57,10 +57,10 @@ def scatter_to_bev(features: torch.Tensor, coords: torch.Tensor, batch_size: int
     return canvas.view(batch_size, ny, nx, c).permute(0, 3, 1, 2).contiguous()
 
 
-def conv_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+def conv_bn_relu(cin: int, cout: int, stride: int = 1, momentum: float = 0.01) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
-        nn.BatchNorm2d(cout, eps=1e-3, momentum=0.01),
+        nn.BatchNorm2d(cout, eps=1e-3, momentum=momentum),
         nn.ReLU(inplace=True),
     )
 
@@ -74,9 +74,10 @@ class PointPillarsEncoder(nn.Module):
         self.voxel_size = tuple(float(v) for v in voxel_size)
         self.nx = int(round((self.point_cloud_range[3] - self.point_cloud_range[0]) / self.voxel_size[0]))
         self.ny = int(round((self.point_cloud_range[4] - self.point_cloud_range[1]) / self.voxel_size[1]))
-        self.pfn = PillarFeatureNet(cfg.in_channels + 6, cfg.pfn_channels)
-        layers = [conv_bn_relu(cfg.pfn_channels, cfg.pfn_channels, 2) for _ in range(int(math.log2(cfg.output_stride)))]
-        layers.append(conv_bn_relu(cfg.pfn_channels, cfg.out_channels))
+        m = cfg.norm_momentum
+        self.pfn = PillarFeatureNet(cfg.in_channels + 6, cfg.pfn_channels, m)
+        layers = [conv_bn_relu(cfg.pfn_channels, cfg.pfn_channels, 2, m) for _ in range(int(math.log2(cfg.output_stride)))]
+        layers.append(conv_bn_relu(cfg.pfn_channels, cfg.out_channels, 1, m))
         self.convs = nn.Sequential(*layers)
         self.out_channels = cfg.out_channels
 

@@ -43,17 +43,17 @@ def mean_voxel_features(voxels: torch.Tensor, num_points: torch.Tensor) -> torch
     return voxels.sum(dim=1) / num_points.clamp(min=1).to(voxels.dtype).unsqueeze(1)
 
 
-def _norm(c: int) -> nn.BatchNorm1d:
-    return nn.BatchNorm1d(c, eps=1e-3, momentum=0.01)
+def _norm(c: int, momentum: float) -> nn.BatchNorm1d:
+    return nn.BatchNorm1d(c, eps=1e-3, momentum=momentum)
 
 
 class SparseConvBlock(nn.Module):
     """A sparse or submanifold conv, BN and ReLU on a ``SparseConvTensor``."""
 
-    def __init__(self, conv: nn.Module, channels: int):
+    def __init__(self, conv: nn.Module, channels: int, momentum: float):
         super().__init__()
         self.conv = conv
-        self.bn = _norm(channels)
+        self.bn = _norm(channels, momentum)
 
     def forward(self, x):
         x = self.conv(x)
@@ -63,13 +63,13 @@ class SparseConvBlock(nn.Module):
 class SparseBasicBlock(nn.Module):
     """Residual block of two submanifold 3x3x3 convs."""
 
-    def __init__(self, channels: int, indice_key: str):
+    def __init__(self, channels: int, indice_key: str, momentum: float):
         super().__init__()
         spconv = _spconv()
         self.conv1 = spconv.SubMConv3d(channels, channels, 3, padding=1, bias=False, indice_key=indice_key)
-        self.bn1 = _norm(channels)
+        self.bn1 = _norm(channels, momentum)
         self.conv2 = spconv.SubMConv3d(channels, channels, 3, padding=1, bias=False, indice_key=indice_key)
-        self.bn2 = _norm(channels)
+        self.bn2 = _norm(channels, momentum)
 
     def forward(self, x):
         out = self.conv1(x)
@@ -89,8 +89,8 @@ class VoxelNetEncoder(nn.Module):
         ny = int(round((pcr[4] - pcr[1]) / voxel_size[1]))
         nz = int(round((pcr[5] - pcr[2]) / voxel_size[2]))
         self.sparse_shape = [nz + 1, ny, nx]
-        base = cfg.base_channels
-        self.conv_input = SparseConvBlock(spconv.SubMConv3d(cfg.in_channels, base, 3, padding=1, bias=False, indice_key="subm1"), base)
+        base, m = cfg.base_channels, cfg.norm_momentum
+        self.conv_input = SparseConvBlock(spconv.SubMConv3d(cfg.in_channels, base, 3, padding=1, bias=False, indice_key="subm1"), base, m)
         stages = []
         cin = base
         last = len(cfg.encoder_channels) - 1
@@ -100,16 +100,16 @@ class VoxelNetEncoder(nn.Module):
                 if j == len(channels) - 1 and i != last:
                     zp = cfg.encoder_z_paddings[i]
                     conv = spconv.SparseConv3d(cin, cout, 3, stride=2, padding=(zp, 1, 1), bias=False, indice_key=f"spconv{i + 2}")
-                    blocks.append(SparseConvBlock(conv, cout))
+                    blocks.append(SparseConvBlock(conv, cout, m))
                 else:
                     if cin != cout:
                         raise ValueError(f"lidar.encoder_channels[{i}][{j}]: a residual block keeps {cin} channels, got {cout}")
-                    blocks.append(SparseBasicBlock(cout, indice_key=f"subm{i + 1}"))
+                    blocks.append(SparseBasicBlock(cout, f"subm{i + 1}", m))
                 cin = cout
             stages.append(nn.Sequential(*blocks))
         self.stages = nn.ModuleList(stages)
         self.conv_out = SparseConvBlock(
-            spconv.SparseConv3d(cin, cin, (3, 1, 1), stride=(2, 1, 1), bias=False, indice_key="spconv_down2"), cin
+            spconv.SparseConv3d(cin, cin, (3, 1, 1), stride=(2, 1, 1), bias=False, indice_key="spconv_down2"), cin, m
         )
         self.out_channels = cfg.out_channels
 
