@@ -206,6 +206,7 @@ def evaluate_breakdown(
     output_dir: str | Path,
     *,
     config=None,
+    sample_tokens: Sequence[str] | None = None,
     subsets: Sequence[Subset] | None = None,
     geometric_mask: Literal["pred", "both"] = "pred",
     recall_thresholds: Sequence[float] = DEFAULT_THRESHOLDS,
@@ -213,19 +214,18 @@ def evaluate_breakdown(
 ) -> dict:
     """The breakdown of a nuScenes results JSON; writes ``breakdown.json`` and ``breakdown.md``.
 
-    ``config`` is a devkit ``DetectionConfig`` (default ``detection_cvpr_2019``);
-    ``subsets`` defaults to :func:`default_subsets` with ``geometric_mask``, plus
-    the hardness rows when the annotations carry ``dgfusion_hardness``.
+    ``eval_set`` is a devkit split name (``mini_val``, ``val``, or a custom split);
+    ``sample_tokens`` restricts the evaluation to those samples (as
+    :func:`dgfusion.evaluation.nuscenes.make_detection_eval`); ``config`` is a devkit
+    ``DetectionConfig`` (default ``detection_cvpr_2019``); ``subsets`` defaults to
+    :func:`default_subsets` with ``geometric_mask``, plus the hardness rows when the
+    annotations carry ``dgfusion_hardness``.
     """
-    from nuscenes.eval.common.config import config_factory
-    from nuscenes.eval.detection.evaluate import DetectionEval
+    from dgfusion.evaluation.nuscenes import make_detection_eval
 
-    results_path = Path(results_path)
-    if not results_path.is_file():
-        raise FileNotFoundError(f"evaluate_breakdown: results_path {results_path} does not exist")
-    output_dir = Path(output_dir)
-    config = config if config is not None else config_factory("detection_cvpr_2019")
-    evaluator = DetectionEval(nusc, config, str(results_path), eval_set, output_dir=str(output_dir), verbose=verbose)
+    evaluator = make_detection_eval(
+        nusc, results_path, eval_set, output_dir, config=config, sample_tokens=sample_tokens, verbose=verbose
+    )
     if subsets is None:
         subsets = default_subsets(geometric_mask, hardness=has_hardness(nusc))
     result = breakdown_from_eval(evaluator, subsets, recall_thresholds)

@@ -1,0 +1,459 @@
+"""``dgfusion profile CONFIG``: per-component forward latency of DGFusion and its baseline.
+
+The components are the paper's latency table: multi-modal encoders
+(``extract_lidar`` + ``extract_camera``), the Instance Match Modules IFG and
+DIPM, the Dual-guided Modules (PGIE + IGPE) and the prediction (fuser, BEV
+backbone, head forward and decoding). Both detectors are built from ``CONFIG``
+(the baseline is the same config with ``dgfusion = None``: same encoders,
+fuser, backbone and head), run the same batch in the same process, and the
+table reports the overhead ratio DGFusion / baseline of the whole forward.
+
+Timing: ``--warmup`` untimed forwards, then ``--repeats`` timed ones; each
+number is the median over the repeats of that component's time in one forward
+(per-sample calls such as DIPM are summed within the forward). Stages are
+timed by wrapping the model's stage methods and hooking its submodules for the
+run only; on CUDA every boundary calls ``torch.cuda.synchronize``. Voxelisation
+(done in the data workers, not in the model) and data loading (``Dataset[i]``,
+which includes it) are timed separately, per sample.
+
+With random weights few proposals pass ``gamma``, so the instance modules have
+little to do; the table gives the instance and pair counts. ``--gamma 0``
+times them at full load; a trained ``--checkpoint`` gives the real load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import json
+import statistics
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import torch
+from torch import nn
+
+# (row label, stages it sums): the paper's rows, then the detail rows.
+TABLE_ROWS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("Multi-modal encoders", ("lidar_encoder", "camera_encoder")),
+    ("- LiDAR encoder", ("lidar_encoder",)),
+    ("- camera encoder", ("camera_encoder",)),
+    ("Instance Match Modules - IFG", ("ifg",)),
+    ("- GCNet context F_C'", ("ifg_context",)),
+    ("- proposal heads (LiDAR + camera)", ("ifg_heads",)),
+    ("- proposal decoding", ("ifg_decode",)),
+    ("- key samples", ("ifg_rest",)),
+    ("Instance Match Modules - DIPM", ("dipm",)),
+    ("Dual-guided Modules (PGIE + IGPE)", ("pgie", "igpe")),
+    ("- enhance, rest (losses off in eval)", ("enhance_rest",)),
+    ("Prediction (fuser + BEV backbone + head)", ("fuser", "bev_backbone", "head", "decode")),
+    ("- fuser", ("fuser",)),
+    ("- BEV backbone", ("bev_backbone",)),
+    ("- head + decoding", ("head", "decode")),
+)
+INSTANCE_STAGES = ("ifg", "dipm", "pgie", "igpe")
+IFG_DETAIL = ("ifg_context", "ifg_heads", "ifg_decode")
+# Stages that partition the forward (the others are parts of these).
+TOP_STAGES = ("lidar_encoder", "camera_encoder", *INSTANCE_STAGES, "enhance_rest", "fuser", "bev_backbone", "head", "decode")
+
+
+class StageTimer:
+    """Accumulates wall time per stage label within one forward; ``sync`` runs at each boundary."""
+
+    def __init__(self, sync: Callable[[], None]):
+        self.sync = sync
+        self.current: dict[str, float] = defaultdict(float)
+        self._undo: list[Callable[[], None]] = []
+        self._starts: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def time(self, label: str) -> Iterator[None]:
+        self.sync()
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.sync()
+            self.current[label] += time.perf_counter() - start
+
+    def wrap(self, owner, name: str, label: str) -> None:
+        """Times calls of ``owner.name`` (a method or a plain callable attribute) until :meth:`restore`."""
+        had_own = name in vars(owner)
+        original = getattr(owner, name)
+        own_value = vars(owner).get(name)
+
+        def timed(*args, **kwargs):
+            with self.time(label):
+                return original(*args, **kwargs)
+
+        setattr(owner, name, timed)
+        self._undo.append(lambda: setattr(owner, name, own_value) if had_own else delattr(owner, name))
+
+    def hook(self, module: nn.Module, label: str) -> None:
+        """Times ``module``'s forward with hooks until :meth:`restore`."""
+
+        def pre(_module, _inputs):
+            self.sync()
+            self._starts[label] = time.perf_counter()
+
+        def post(_module, _inputs, _output):
+            self.sync()
+            self.current[label] += time.perf_counter() - self._starts.pop(label)
+
+        handles = [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
+        self._undo.append(lambda: [h.remove() for h in handles])
+
+    def take(self) -> dict[str, float]:
+        """The stage times of the forward just run (seconds), and a fresh start."""
+        out, self.current = dict(self.current), defaultdict(float)
+        return out
+
+    def restore(self) -> None:
+        for undo in reversed(self._undo):
+            undo()
+        self._undo.clear()
+
+
+def instrument(model: nn.Module, timer: StageTimer) -> None:
+    """Wraps the stages of a BEVFusion / DGFusion detector (see :data:`TABLE_ROWS`)."""
+    timer.wrap(model, "extract_lidar", "lidar_encoder")
+    timer.wrap(model, "extract_camera", "camera_encoder")
+    timer.wrap(model, "enhance", "enhance")
+    timer.wrap(model, "fuse", "fuser")
+    timer.hook(model.bev_backbone, "bev_backbone")
+    timer.hook(model.head, "head")
+    timer.wrap(model.head, "decode", "decode")
+    for name in INSTANCE_STAGES:
+        part = getattr(model, name, None)
+        if isinstance(part, nn.Module):
+            timer.hook(part, name)
+        elif part is not None:  # DIPM is a plain callable (the Rust matcher)
+            timer.wrap(model, name, name)
+    ifg = getattr(model, "ifg", None)
+    if ifg is not None:
+        for child, label in (("context", "ifg_context"), ("lidar_head", "ifg_heads"), ("camera_head", "ifg_heads")):
+            if isinstance(getattr(ifg, child, None), nn.Module):
+                timer.hook(getattr(ifg, child), label)
+        for child in ("lidar_head", "camera_head"):
+            if hasattr(getattr(ifg, child, None), "decode"):
+                timer.wrap(getattr(ifg, child), "decode", "ifg_decode")
+
+
+@dataclass
+class ModelProfile:
+    """Median milliseconds per stage (and of the whole forward) over ``repeats`` forwards."""
+
+    name: str
+    stages_ms: dict[str, float]
+    total_ms: float
+    repeats: int
+    counts: dict[str, float] = field(default_factory=dict)
+
+    def row_ms(self, stages: tuple[str, ...]) -> float | None:
+        present = [s for s in stages if s in self.stages_ms]
+        return sum(self.stages_ms[s] for s in present) if present else None
+
+
+def profile_model(model: nn.Module, batch, *, repeats: int = 10, warmup: int = 3, name: str = "") -> ModelProfile:
+    """Times ``model(batch)`` in eval mode, per stage; ``batch`` is already on the model's device."""
+    if repeats < 1 or warmup < 0:
+        raise ValueError(f"profile: repeats must be >= 1 and warmup >= 0, got {repeats} and {warmup}")
+    device = next(model.parameters()).device
+    sync = (lambda: torch.cuda.synchronize(device)) if device.type == "cuda" else (lambda: None)
+    model.eval()
+    timer = StageTimer(sync)
+    per_run: list[dict[str, float]] = []
+    counts: list[dict[str, float]] = []
+    instrument(model, timer)
+    try:
+        with torch.no_grad():
+            for i in range(warmup + repeats):
+                timer.take()
+                with timer.time("total"):
+                    model(batch)
+                stages = timer.take()
+                if i >= warmup:
+                    per_run.append(stages)
+                    counts.append(_instance_counts(model))
+    finally:
+        timer.restore()
+    labels = sorted({k for run in per_run for k in run})
+    medians = {k: 1e3 * statistics.median(run.get(k, 0.0) for run in per_run) for k in labels}
+    total = medians.pop("total")
+    if "enhance" in medians:
+        inner = sum(medians.get(k, 0.0) for k in INSTANCE_STAGES)
+        medians["enhance_rest"] = max(medians.pop("enhance") - inner, 0.0)
+    if "ifg" in medians and any(k in medians for k in IFG_DETAIL):
+        medians["ifg_rest"] = max(medians["ifg"] - sum(medians.get(k, 0.0) for k in IFG_DETAIL), 0.0)
+    mean_counts = {k: statistics.fmean(c[k] for c in counts) for k in counts[0]} if counts and counts[0] else {}
+    return ModelProfile(name or type(model).__name__, medians, total, repeats, mean_counts)
+
+
+def time_data(dataset, cfg, *, repeats: int = 5, index: int = 0) -> dict[str, float]:
+    """Median milliseconds of ``dataset[index]`` (data loading, voxelisation included) and of the
+    voxelisation alone on that sample's points with the config's eval settings."""
+    from dgfusion.ops import voxelize
+
+    loading, voxel = [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        sample = dataset[index]
+        loading.append(time.perf_counter() - start)
+        points = sample.points.numpy()
+        start = time.perf_counter()
+        voxelize(points, cfg.voxel.voxel_size, cfg.voxel.point_cloud_range, cfg.voxel.max_points_per_voxel, cfg.voxel.max_voxels_eval)
+        voxel.append(time.perf_counter() - start)
+    return {
+        "data_loading_ms": 1e3 * statistics.median(loading),
+        "voxelisation_ms": 1e3 * statistics.median(voxel),
+        "num_points": int(sample.points.shape[0]),
+    }
+
+
+def baseline_config(cfg):
+    """The baseline of ``cfg``: the same config with ``dgfusion = None``."""
+    base = copy.deepcopy(cfg)
+    base.dgfusion = None
+    base.name = f"{cfg.name}_baseline" if not cfg.name.startswith("bevfusion") else cfg.name
+    return base
+
+
+def dgfusion_config(cfg):
+    """``cfg`` as DGFusion: unchanged when it has ``dgfusion``, else with the default DGFusion settings."""
+    from dgfusion.models.instance.config import DGFusionConfig
+
+    out = copy.deepcopy(cfg)
+    if out.dgfusion is None:
+        out.dgfusion = DGFusionConfig()
+        out.name = out.name.replace("bevfusion", "dgfusion")
+    return out
+
+
+def profile_pair(
+    cfg,
+    dataset,
+    *,
+    device: str = "cpu",
+    checkpoint: str | Path | None = None,
+    repeats: int = 10,
+    warmup: int = 3,
+    index: int = 0,
+    data_repeats: int = 5,
+    models: dict[str, nn.Module] | None = None,
+) -> dict:
+    """Profiles DGFusion (``cfg``, or ``cfg`` + default DGFusion settings) and its baseline on
+    ``dataset[index]``; returns the JSON-ready result (see :func:`to_markdown`).
+
+    ``checkpoint`` loads into DGFusion, and its shared weights (encoders, fuser,
+    backbone, head) into the baseline. ``models`` may pass already built (trained)
+    ``{"dgfusion": ..., "baseline": ...}`` instead.
+    """
+    from dgfusion.structures import collate
+
+    dg_cfg, base_cfg = dgfusion_config(cfg), baseline_config(cfg)
+    models = dict(models or {})
+    if not models:
+        models = {"dgfusion": _build(dg_cfg, checkpoint, strict=True), "baseline": _build(base_cfg, checkpoint, strict=False)}
+    batch = collate([dataset[index]]).to(device)
+    profiles = {}
+    # Baseline first, then DGFusion, then the baseline again: the median of both baseline
+    # passes guards the ratio against a drift of the machine's speed during the run.
+    order = ("baseline", "dgfusion", "baseline")
+    runs: dict[str, list[ModelProfile]] = defaultdict(list)
+    for key in order:
+        model = models[key].to(device)
+        runs[key].append(profile_model(model, batch, repeats=repeats, warmup=warmup, name=key))
+    for key, found in runs.items():
+        profiles[key] = found[0] if len(found) == 1 else _merge_profiles(found)
+    data = time_data(dataset, base_cfg, repeats=data_repeats, index=index)
+    ratio = profiles["dgfusion"].total_ms / profiles["baseline"].total_ms
+    return {
+        "config": dg_cfg.name,
+        "baseline_config": base_cfg.name,
+        "device": _device_name(device),
+        "threads": torch.get_num_threads(),
+        "repeats": repeats,
+        "warmup": warmup,
+        "checkpoint": str(checkpoint) if checkpoint else None,
+        "gamma": dg_cfg.dgfusion.gamma,
+        "models": {k: _profile_dict(p) for k, p in profiles.items()},
+        "ratio": ratio,
+        "data": data,
+    }
+
+
+def to_markdown(result: dict) -> str:
+    """The latency table (ms) in the paper's layout, both models side by side, with the ratio."""
+    base, dg = result["models"]["baseline"], result["models"]["dgfusion"]
+    lines = [
+        f"Latency per forward, batch 1, {result['device']} ({result['threads']} threads), "
+        f"median of {result['repeats']} after {result['warmup']} warm-up runs.",
+        "",
+        "| Component | BEVFusion (baseline) [ms] | DGFusion [ms] |",
+        "|---|---|---|",
+        f"| **Model (whole forward)** | **{base['total_ms']:.1f}** | **{dg['total_ms']:.1f}** |",
+    ]
+    for label, stages in TABLE_ROWS:
+        a, b = _row(base, stages), _row(dg, stages)
+        if a is None and b is None:
+            continue
+        lines.append(f"| {label} | {_ms(a)} | {_ms(b)} |")
+    lines.append(f"| **DGFusion / baseline** | | **{result['ratio']:.2f}x** |")
+    data = result["data"]
+    lines += [
+        "",
+        "Outside the model (per sample, reported separately):",
+        "",
+        "| Step | [ms] |",
+        "|---|---|",
+        f"| Data loading (`Dataset[i]`, voxelisation included) | {data['data_loading_ms']:.1f} |",
+        f"| Voxelisation alone ({data['num_points']} points) | {data['voxelisation_ms']:.2f} |",
+    ]
+    counts = dg.get("counts") or {}
+    if counts:
+        lines += ["", "DGFusion load per sample (mean): " + ", ".join(f"{k} {v:.1f}" for k, v in counts.items())
+                  + f" (gamma {result['gamma']:g})."]
+    return "\n".join(lines) + "\n"
+
+
+def write_profile(result: dict, out_dir: str | Path) -> tuple[Path, Path]:
+    """Writes ``profile.json`` and ``profile.md`` into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    js, md = out_dir / "profile.json", out_dir / "profile.md"
+    js.write_text(json.dumps(result, indent=2))
+    md.write_text(to_markdown(result))
+    return js, md
+
+
+# --------------------------------------------------------------------------- command
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", help="named config or YAML (DGFusion; its baseline is profiled alongside)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    parser.add_argument("--checkpoint", help="weights for DGFusion (shared weights also go to the baseline)")
+    parser.add_argument("--repeats", type=int, default=10, help="timed forwards (median; default 10)")
+    parser.add_argument("--warmup", type=int, default=3, help="untimed forwards first (default 3)")
+    parser.add_argument("--data-root", help="nuScenes-format data (default: a tiny synthetic dataset in a temp dir)")
+    parser.add_argument("--infos", help="info file (default: found in or created from the data root)")
+    parser.add_argument("--split", default="val", help="split of the profiled sample (default: val)")
+    parser.add_argument("--index", type=int, default=0, help="sample index (default: 0)")
+    parser.add_argument("--gamma", type=float, help="override the proposal score threshold (0: full load when untrained)")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--out", help="also write profile.json and profile.md into this folder")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dgfusion.engine.train import run_cleanly
+
+    def go() -> int:
+        from dgfusion.config import load_config
+
+        if args.device == "cuda" and not torch.cuda.is_available():
+            raise ValueError("profile: --device cuda but CUDA is not available")
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        cfg = dgfusion_config(load_config(args.config))
+        if args.gamma is not None:
+            cfg.dgfusion.gamma = float(args.gamma)
+        with _dataset_for(cfg, args.data_root, args.infos, args.split) as dataset:
+            result = profile_pair(
+                cfg, dataset, device=args.device, checkpoint=args.checkpoint,
+                repeats=args.repeats, warmup=args.warmup, index=args.index,
+            )
+        print(to_markdown(result))
+        if args.out:
+            write_profile(result, args.out)
+        return 0
+
+    return run_cleanly("profile", go)
+
+
+@contextlib.contextmanager
+def _dataset_for(cfg, data_root, infos, split: str):
+    """The dataset of ``data_root``, or of a tiny synthetic dataset made in a temp dir."""
+    from dgfusion.engine.data import build_dataset
+
+    if data_root:
+        yield build_dataset(cfg, data_root, infos, split=split, training=False)
+        return
+    import tempfile
+
+    from dgfusion.data.synthetic import make_dataset
+
+    with tempfile.TemporaryDirectory(prefix="dgfusion_profile_") as tmp:
+        root = Path(tmp) / "data"
+        print(f"profile: no --data-root, making a tiny synthetic dataset in {root}")
+        make_dataset(root, scenes=2, samples_per_scene=2, seed=0, image_size=_image_size(cfg))
+        yield build_dataset(cfg, root, None, split=split, training=False, work_dir=Path(tmp))
+
+
+def _image_size(cfg) -> tuple[int, int]:
+    """Synthetic images a little larger than the model's input, as camera images are."""
+    h, w = cfg.data.image_size
+    return (2 * h, 2 * w)
+
+
+def _build(cfg, checkpoint, strict: bool) -> nn.Module:
+    from dgfusion.models import build_detector
+
+    model = build_detector(cfg)
+    if checkpoint:
+        from dgfusion.engine.checkpoint import load_checkpoint, load_model_weights
+
+        if strict:
+            load_model_weights(model, checkpoint, cfg.name)
+        else:
+            own = model.state_dict()
+            shared = {k: v for k, v in load_checkpoint(checkpoint)["model"].items() if k in own and own[k].shape == v.shape}
+            model.load_state_dict(shared, strict=False)
+    return model.eval()
+
+
+def _instance_counts(model) -> dict[str, float]:
+    matches = getattr(model, "last_matches", None)
+    if not matches:
+        return {}
+    n = len(matches)
+    return {
+        "LiDAR instances": sum(len(m.lidar_centres) for m in matches) / n,
+        "camera instances": sum(len(m.camera_centres) for m in matches) / n,
+        "EIP": sum(len(m.eip) for m in matches) / n,
+        "C-HIP": sum(len(m.c_hip) for m in matches) / n,
+        "L-HIP": sum(len(m.l_hip) for m in matches) / n,
+    }
+
+
+def _merge_profiles(found: list[ModelProfile]) -> ModelProfile:
+    stages = {k: statistics.median(p.stages_ms.get(k, 0.0) for p in found) for k in found[0].stages_ms}
+    total = statistics.median(p.total_ms for p in found)
+    return ModelProfile(found[0].name, stages, total, sum(p.repeats for p in found), found[0].counts)
+
+
+def _profile_dict(p: ModelProfile) -> dict:
+    return {
+        "total_ms": p.total_ms,
+        "stages_ms": p.stages_ms,
+        "rows_ms": {label: p.row_ms(stages) for label, stages in TABLE_ROWS if p.row_ms(stages) is not None},
+        "counts": p.counts,
+    }
+
+
+def _row(model: dict, stages: tuple[str, ...]) -> float | None:
+    present = [s for s in stages if s in model["stages_ms"]]
+    return sum(model["stages_ms"][s] for s in present) if present else None
+
+
+def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}" if value >= 1 else f"{value:.2f}"
+
+
+def _device_name(device: str) -> str:
+    if device == "cuda":
+        return torch.cuda.get_device_name()
+    return "CPU"

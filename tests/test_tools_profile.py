@@ -1,0 +1,87 @@
+"""The latency profile: every component timed with a positive median, stages restored afterwards."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from dgfusion.configs import get_config
+from dgfusion.structures import Sample
+from dgfusion.tools.profile import TOP_STAGES, StageTimer, profile_model, profile_pair, to_markdown
+
+
+def _sample(cfg, seed: int = 0) -> Sample:
+    """A random sample on the config's grid: points all around, six cameras looking along +x."""
+    from dgfusion.ops import voxelize
+
+    gen = torch.Generator().manual_seed(seed)
+    span = torch.tensor([90.0, 90.0, 5.0, 1.0, 0.0])
+    points = torch.rand(6000, 5, generator=gen) * span - torch.tensor([45.0, 45.0, 3.0, 0.0, 0.0])
+    v = cfg.voxel
+    voxels, coords, num = voxelize(points, v.voxel_size, v.point_cloud_range, v.max_points_per_voxel, v.max_voxels_eval)
+    h, w = cfg.data.image_size
+    k = torch.tensor([[w / 2.0, 0, w / 2.0, 0], [0, w / 2.0, h / 2.0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    cam2lidar = torch.tensor([[0.0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]])
+    six = lambda m: m.expand(6, 4, 4).clone()  # noqa: E731
+    return Sample(
+        points=points, voxels=voxels, voxel_coords=coords, voxel_num_points=num,
+        images=torch.randn(6, 3, h, w, generator=gen), camera_intrinsics=six(k), camera2lidar=six(cam2lidar),
+        lidar2image=six(k @ torch.linalg.inv(cam2lidar)), img_aug_matrix=six(torch.eye(4)), lidar_aug_matrix=torch.eye(4),
+        gt_boxes=torch.zeros(0, 9), gt_labels=torch.zeros(0, dtype=torch.int64), meta={"token": "random"},
+    )
+
+
+def test_pair_profile_has_every_component():
+    torch.manual_seed(0)
+    cfg = get_config("dgfusion_small")
+    cfg.dgfusion.gamma = 0.0  # untrained weights: let every proposal through so IFG..IGPE all work
+    result = profile_pair(cfg, [_sample(cfg)], repeats=2, warmup=1, data_repeats=1)
+    dg, base = result["models"]["dgfusion"], result["models"]["baseline"]
+    expected_base = {"lidar_encoder", "camera_encoder", "fuser", "bev_backbone", "head", "decode", "enhance_rest"}
+    assert set(base["stages_ms"]) == expected_base
+    instance = {"ifg", "dipm", "pgie", "igpe", "ifg_context", "ifg_heads", "ifg_decode", "ifg_rest"}
+    assert set(dg["stages_ms"]) == expected_base | instance
+    for name, ms in dg["stages_ms"].items():
+        if name not in ("enhance_rest", "ifg_rest"):
+            assert ms > 0, name
+    assert dg["counts"]["LiDAR instances"] > 0 and dg["counts"]["camera instances"] > 0
+    # The stages are disjoint parts of the forward: they cannot sum to more than it.
+    assert sum(dg["stages_ms"][k] for k in TOP_STAGES) <= dg["total_ms"] * 1.05
+    assert result["ratio"] == dg["total_ms"] / base["total_ms"] > 0
+    assert result["data"]["voxelisation_ms"] > 0 and result["data"]["num_points"] == 6000
+    text = to_markdown(result)
+    assert "Instance Match Modules - DIPM" in text and "DGFusion / baseline" in text
+
+
+class _Toy(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.inner = nn.Linear(4, 4)
+
+    def step(self, x):
+        return x * 2
+
+    def forward(self, x):
+        return self.inner(self.step(x))
+
+
+def test_timer_wraps_and_restores():
+    toy = _Toy()
+    timer = StageTimer(lambda: None)
+    timer.wrap(toy, "step", "step")
+    timer.hook(toy.inner, "inner")
+    toy(torch.ones(2, 4))
+    toy(torch.ones(2, 4))
+    times = timer.take()
+    assert set(times) == {"step", "inner"} and all(t > 0 for t in times.values())
+    timer.restore()
+    assert "step" not in vars(toy) and not toy.inner._forward_hooks and not toy.inner._forward_pre_hooks
+    toy(torch.ones(2, 4))
+    assert timer.take() == {}
+
+
+def test_profile_model_rejects_bad_counts():
+    import pytest
+
+    with pytest.raises(ValueError, match="repeats"):
+        profile_model(_Toy(), None, repeats=0)
