@@ -455,6 +455,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("config", help="a named config (bevfusion_small, ...) or a YAML file")
     parser.add_argument("--data-root", required=True, help="nuScenes-format data root")
     parser.add_argument("--infos", help="info file of the training split (default: found in or created from the data root)")
+    parser.add_argument("--split", default="train", help="training split when --infos is absent (train, mini_train, all, ...)")
     parser.add_argument("--work-dir", required=True, help="folder for checkpoints, logs and TensorBoard events")
     parser.add_argument(
         "--resume", nargs="?", const=True, default=False, metavar="CHECKPOINT",
@@ -477,7 +478,7 @@ def run(args: argparse.Namespace) -> int:
         result = train(
             cfg, args.data_root, args.work_dir, infos=args.infos, resume=args.resume,
             epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, device=args.device,
-            workers=args.workers, stop_at_step=args.stop_at_step, progress=not args.no_progress,
+            workers=args.workers, stop_at_step=args.stop_at_step, progress=not args.no_progress, split=args.split,
         )
         print(f"trained {result.step} steps; checkpoint: {result.checkpoint}")
         return 0

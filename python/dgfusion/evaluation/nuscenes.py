@@ -255,9 +255,10 @@ def make_detection_eval(
 ):
     """The devkit's ``DetectionEval``, constructed (boxes loaded and filtered), not yet run.
 
-    With ``sample_tokens`` the results file may cover only those samples: it is padded
-    with empty lists for the rest of the split (``DetectionEval`` insists on the whole
-    split), and the evaluator is then restricted to ``sample_tokens``.
+    With ``sample_tokens`` the results file may cover only those samples: a copy
+    (``output_dir/results_padded.json``) holds exactly the split's samples, empty for
+    those without results (``DetectionEval`` insists on the whole split), and the
+    evaluator is then restricted to ``sample_tokens``.
     """
     from nuscenes.eval.detection.evaluate import DetectionEval
 
@@ -274,8 +275,7 @@ def make_detection_eval(
         if missing:
             raise ValueError(f"sample tokens not in split {eval_set!r}: {missing[:5]}")
         data = json.loads(results_path.read_text())
-        for token in split:
-            data["results"].setdefault(token, [])
+        data["results"] = {t: data["results"].get(t, []) for t in split}
         results_path = write_results(data, output_dir / "results_padded.json")
     with contextlib.ExitStack() as quiet:
         if not verbose:  # the devkit prints and draws progress bars while loading
