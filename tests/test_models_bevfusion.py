@@ -51,14 +51,14 @@ def test_stage_shapes_of_bevfusion_small():
 
 
 @pytest.mark.slow
-def test_training_losses_fall_when_overfitting_a_tiny_batch():
+def test_overfitting_a_tiny_batch_lowers_the_loss_and_finds_the_boxes():
     torch.manual_seed(0)
     cfg = tiny_config()
     model = build_detector(cfg).train()
     batch = make_batch(cfg, batch_size=1, num_boxes=4, background=800, per_box=80)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     totals = []
-    for _ in range(12):
+    for _ in range(40):
         losses = model(batch)
         assert set(losses) == {"loss_cls", "loss_bbox", "loss_heatmap"}
         total = sum(losses.values())
@@ -67,7 +67,15 @@ def test_training_losses_fall_when_overfitting_a_tiny_batch():
         total.backward()
         opt.step()
         totals.append(float(total.detach()))
-    assert sum(totals[-3:]) < 0.5 * sum(totals[:3]), totals
+    assert sum(totals[-3:]) < 0.1 * sum(totals[:3]), totals
+    model.eval()
+    with torch.no_grad():
+        dets = model(batch)[0]
+    gt, labels = batch.gt_boxes[0], batch.gt_labels[0]
+    top = dets.scores > 0.2
+    dist = torch.cdist(gt[:, :2], dets.boxes[top, :2])
+    same = labels.view(-1, 1) == dets.labels[top].view(1, -1)
+    assert ((dist < 1.0) & same).any(dim=1).all(), (gt, dets)
 
 
 def test_a_sample_without_gt_boxes_trains():
