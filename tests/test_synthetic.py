@@ -22,6 +22,7 @@ from dgfusion import cli  # noqa: E402
 from dgfusion.data import synthetic  # noqa: E402
 from dgfusion.data import synthetic_scene as sc  # noqa: E402
 from dgfusion.data import synthetic_sensors as ss  # noqa: E402
+from dgfusion.data import synthetic_tables as tb  # noqa: E402
 
 ARGS = dict(scenes=2, samples_per_scene=3, seed=3, image_size=(96, 176))
 
@@ -49,7 +50,7 @@ def test_devkit_loads_with_linked_tables(nusc, dataroot):
     assert len(nusc.scene) == 2 and len(nusc.sample) == 6
     splits = json.loads((dataroot / "splits.json").read_text())
     assert splits["train"] == ["scene-0061"] and splits["val"] == ["scene-0103"]
-    assert synthetic.MINI_TRAIN == tuple(nus_splits.mini_train) and synthetic.MINI_VAL == tuple(nus_splits.mini_val)
+    assert tb.MINI_TRAIN == tuple(nus_splits.mini_train) and tb.MINI_VAL == tuple(nus_splits.mini_val)
     for scene in nusc.scene:
         tokens, token = [], scene["first_sample_token"]
         while token:
@@ -144,10 +145,10 @@ def test_same_arguments_give_same_bytes(tmp_path):
 
 
 def test_scene_names_follow_the_devkit_splits():
-    version, names, record = synthetic.scene_names(6)
+    version, names, record = tb.scene_names(6)
     assert version == "v1.0-mini" and record["val"] == list(nus_splits.mini_val) and len(record["train"]) == 4
-    assert synthetic.scene_names(1)[2]["val"] == []
-    version, names, record = synthetic.scene_names(20)
+    assert tb.scene_names(1)[2]["val"] == []
+    version, names, record = tb.scene_names(20)
     assert version == "v1.0-trainval" and (record["train_split"], record["val_split"]) == ("train", "val")
     assert len(record["val"]) == 3 and set(record["val"]) <= set(nus_splits.val)
     assert set(record["train"]) <= set(nus_splits.train) and names == record["train"] + record["val"]

@@ -20,7 +20,7 @@ that ``nuscenes.nuscenes.NuScenes(version, dataroot)`` loads and the devkit's
   ``sweep_azimuth_steps`` (a coarser azimuth resolution than keyframes, to stay fast).
 - ``OUT/samples/CAM_*/*.jpg``: the six cameras at keyframes only, ``image_size``
   (H, W), nuScenes-like intrinsics (scaled from 1600x900) and extrinsics. Camera
-  timestamps lag/lead the LiDAR keyframe by a few ms (:data:`CAMERA_TIME_OFFSETS_US`)
+  timestamps lag/lead the LiDAR keyframe by a few ms (``synthetic_tables.CAMERA_TIME_OFFSETS_US``)
   and every sample_data has its own ego pose, as in nuScenes.
 - ``OUT/maps/<token>.png``: one semantic-prior raster (road and sidewalks, 0.1 m
   per pixel, global frame) shared by all logs.
@@ -57,7 +57,6 @@ The same arguments give the same bytes.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import shutil
 from dataclasses import dataclass
@@ -65,55 +64,24 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
-from pyquaternion import Quaternion
 
 from dgfusion.conventions import CAMERA_NAMES
 from dgfusion.data import synthetic_scene as sc
 from dgfusion.data import synthetic_sensors as ss
+from dgfusion.data import synthetic_tables as tb
+from dgfusion.data.synthetic_tables import (
+    BASE_TIMESTAMP_US,
+    CAMERA_RIGS,
+    CAMERA_TIME_OFFSETS_US,
+    LIDAR_TRANSLATION,
+    LIDAR_YAW,
+    TABLES,
+)
 
 KEYFRAME_EVERY = 10  # LiDAR at 20 Hz, keyframes at 2 Hz
 LIDAR_PERIOD_US = 50_000
 ANNOTATION_RANGE = 60.0
 VISIBILITY_SIZE = (180, 320)
-LIDAR_TRANSLATION = (0.943, 0.0, 1.84)
-LIDAR_YAW = -np.pi / 2
-# channel: (translation in the ego frame, yaw [deg], focal length, cx, cy) for 1600x900 images.
-CAMERA_RIGS: dict[str, tuple[tuple[float, float, float], float, float, float, float]] = {
-    "CAM_FRONT": ((1.70, 0.016, 1.51), 0.0, 1266.4, 816.3, 491.5),
-    "CAM_FRONT_RIGHT": ((1.55, -0.49, 1.50), -55.0, 1260.8, 807.9, 495.3),
-    "CAM_FRONT_LEFT": ((1.52, 0.49, 1.51), 55.0, 1272.6, 826.6, 479.8),
-    "CAM_BACK": ((0.03, 0.0, 1.57), 180.0, 809.2, 829.2, 481.8),
-    "CAM_BACK_LEFT": ((1.04, 0.48, 1.56), 110.0, 1256.7, 817.8, 451.9),
-    "CAM_BACK_RIGHT": ((1.04, -0.48, 1.56), -110.0, 1259.5, 807.3, 501.2),
-}
-CAMERA_TIME_OFFSETS_US = {
-    "CAM_FRONT": 0, "CAM_FRONT_RIGHT": 8_000, "CAM_BACK_RIGHT": 16_000,
-    "CAM_BACK": 24_000, "CAM_BACK_LEFT": -16_000, "CAM_FRONT_LEFT": -8_000,
-}
-CATEGORIES = (
-    "animal", "human.pedestrian.adult", "human.pedestrian.child", "human.pedestrian.construction_worker",
-    "human.pedestrian.personal_mobility", "human.pedestrian.police_officer", "human.pedestrian.stroller",
-    "human.pedestrian.wheelchair", "movable_object.barrier", "movable_object.debris",
-    "movable_object.pushable_pullable", "movable_object.trafficcone", "static_object.bicycle_rack",
-    "vehicle.bicycle", "vehicle.bus.bendy", "vehicle.bus.rigid", "vehicle.car", "vehicle.construction",
-    "vehicle.emergency.ambulance", "vehicle.emergency.police", "vehicle.motorcycle", "vehicle.trailer",
-    "vehicle.truck",
-)
-ATTRIBUTES = (
-    "vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
-    "pedestrian.sitting_lying_down", "pedestrian.standing", "pedestrian.moving",
-)
-VISIBILITY_LEVELS = (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100"))
-TABLES = (
-    "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
-    "sample_annotation", "sample_data", "scene", "sensor", "visibility",
-)
-BASE_TIMESTAMP_US = 1_600_000_000_000_000
-# The devkit's official v1.0-mini scene names (nuscenes.utils.splits), copied so that
-# small sets need not import the devkit; tests check they match.
-MINI_TRAIN = ("scene-0061", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-1077", "scene-1094",
-              "scene-1100")
-MINI_VAL = ("scene-0103", "scene-0916")
 
 
 @dataclass(frozen=True)
@@ -157,12 +125,12 @@ def make_dataset(
     cfg = _validate(scenes, samples_per_scene, seed, image_size, objects_per_scene, lidar_hard_fraction,
                     camera_hard_fraction, azimuth_steps, sweep_azimuth_steps)
     root = _prepare(Path(out_dir), overwrite)
-    version, names, splits = scene_names(cfg.scenes)
+    version, names, splits = tb.scene_names(cfg.scenes)
     tables: dict[str, list[dict]] = {name: [] for name in TABLES}
-    _static_tables(tables)
+    tb.static_tables(tables)
     duration = (cfg.samples_per_scene * KEYFRAME_EVERY - 1) * LIDAR_PERIOD_US * 1e-6
     map_size = 9.0 * duration + 2 * 100.0 + 40.0  # the longest street plus clutter and margin
-    map_token = _token(cfg.seed, "map")
+    map_token = tb.token_of(cfg.seed, "map")
     streets = []
     scene_iter = range(cfg.scenes)
     if progress:
@@ -175,7 +143,7 @@ def make_dataset(
         "token": map_token, "log_tokens": [log["token"] for log in tables["log"]],
         "category": "semantic_prior", "filename": f"maps/{map_token}.png",
     })
-    _write_map(root / "maps" / f"{map_token}.png", streets, map_size)
+    tb.write_map(root / "maps" / f"{map_token}.png", streets, map_size)
     table_dir = root / version
     table_dir.mkdir(parents=True, exist_ok=True)
     for name, rows in tables.items():
@@ -183,29 +151,6 @@ def make_dataset(
     splits["generator"] = {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.__dict__.items()}
     (root / "splits.json").write_text(json.dumps(splits, indent=1))
     return root
-
-
-def scene_names(n: int) -> tuple[str, list[str], dict]:
-    """Version, scene names (train scenes first) and split record for ``n`` scenes.
-
-    Up to 10 scenes: ``v1.0-mini`` with the official mini names (val: 0 scenes
-    for n = 1, 1 for 2-5, 2 for 6-10). More: ``v1.0-trainval``, 15% val.
-    """
-    if n <= 10:
-        n_val = 0 if n == 1 else (1 if n <= 5 else 2)
-        train, val = MINI_TRAIN[: n - n_val], MINI_VAL[:n_val]
-        version, split_names = "v1.0-mini", ("mini_train", "mini_val")
-    else:
-        from nuscenes.utils import splits as nus_splits
-
-        n_val = max(1, int(round(0.15 * n)))
-        if n - n_val > len(nus_splits.train) or n_val > len(nus_splits.val):
-            raise ValueError(f"scenes: at most {len(nus_splits.train) + len(nus_splits.val)} supported, got {n}")
-        train, val = nus_splits.train[: n - n_val], nus_splits.val[:n_val]
-        version, split_names = "v1.0-trainval", ("train", "val")
-    record = {"version": version, "train": list(train), "val": list(val),
-              "train_split": split_names[0], "val_split": split_names[1]}
-    return version, list(train) + list(val), record
 
 
 def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, name: str, duration: float,
@@ -220,15 +165,15 @@ def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, nam
     heading = float(rng.uniform(-np.pi, np.pi))
     travel = scene.ego_speed * duration
     centre = np.full(2, map_size / 2.0)
-    origin = centre - _rot2(heading) @ np.array([travel / 2.0, 0.0])
+    origin = centre - tb.rot2(heading) @ np.array([travel / 2.0, 0.0])
     obj = scene.objects
     logfile = f"synth-{seed}-{index:04d}"
-    log_token, scene_token = _token(seed, "log", index), _token(seed, "scene", index)
+    log_token, scene_token = tb.token_of(seed, "log", index), tb.token_of(seed, "scene", index)
     tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": "synth",
                           "date_captured": "2026-01-01", "location": "synthetic-city"})
-    calib = _calibrations(tables, cfg, index)
-    cameras = {ch: _camera(ch, cfg.image_size) for ch in CAMERA_NAMES}
-    vis_cameras = {ch: _camera(ch, VISIBILITY_SIZE) for ch in CAMERA_NAMES}
+    calib = tb.calibrations(tables, cfg.seed, cfg.image_size, index)
+    cameras = {ch: tb.camera(ch, cfg.image_size) for ch in CAMERA_NAMES}
+    vis_cameras = {ch: tb.camera(ch, VISIBILITY_SIZE) for ch in CAMERA_NAMES}
     use_image_for_vis = cfg.image_size[0] >= VISIBILITY_SIZE[0] and cfg.image_size[1] >= VISIBILITY_SIZE[1]
     base_ts = BASE_TIMESTAMP_US + index * 100_000_000
     chains: dict[str, list[dict]] = {}
@@ -239,7 +184,7 @@ def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, nam
         ts = base_ts + k * LIDAR_PERIOD_US
         key = k % KEYFRAME_EVERY == KEYFRAME_EVERY - 1
         key_index = k // KEYFRAME_EVERY
-        sample_token = _token(seed, "sample", index, key_index)
+        sample_token = tb.token_of(seed, "sample", index, key_index)
         if key:
             sample_rows.append({"token": sample_token, "timestamp": ts, "scene_token": scene_token})
         ego_xy = scene.ego_xy(t)
@@ -252,10 +197,10 @@ def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, nam
         folder = "samples" if key else "sweeps"
         filename = f"{folder}/LIDAR_TOP/{logfile}__LIDAR_TOP__{ts}.pcd.bin"
         _write_bytes(root / filename, points.tobytes())
-        sd_token = _token(seed, "sd", index, "LIDAR_TOP", k)
-        chains.setdefault("LIDAR_TOP", []).append(_sample_data(
+        sd_token = tb.token_of(seed, "sd", index, "LIDAR_TOP", k)
+        chains.setdefault("LIDAR_TOP", []).append(tb.sample_data_row(
             sd_token, sample_token, calib["LIDAR_TOP"], ts, key, filename, "pcd", 0, 0))
-        tables["ego_pose"].append(_ego_pose(sd_token, ts, origin, heading, ego_xy))
+        tables["ego_pose"].append(tb.ego_pose_row(sd_token, ts, origin, heading, ego_xy))
         if not key:
             continue
         boxes = obj.boxes_at(t)
@@ -279,26 +224,26 @@ def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, nam
             visible += vis
             cam_file = f"samples/{ch}/{logfile}__{ch}__{ts + offset}.jpg"
             _write_jpeg(root / cam_file, image)
-            cam_sd = _token(seed, "sd", index, ch, k)
-            chains.setdefault(ch, []).append(_sample_data(
+            cam_sd = tb.token_of(seed, "sd", index, ch, k)
+            chains.setdefault(ch, []).append(tb.sample_data_row(
                 cam_sd, sample_token, calib[ch], ts + offset, True, cam_file, "jpg",
                 cfg.image_size[0], cfg.image_size[1]))
-            tables["ego_pose"].append(_ego_pose(cam_sd, ts + offset, origin, heading, cam_xy))
+            tables["ego_pose"].append(tb.ego_pose_row(cam_sd, ts + offset, origin, heading, cam_xy))
         fraction = np.where(projected > 0, visible / np.maximum(projected, 1), 0.0)
         level = 1 + (fraction >= 0.4).astype(int) + (fraction >= 0.6) + (fraction >= 0.8)
         for j in np.flatnonzero(in_range):
-            ann_by_object.setdefault(int(j), []).append(_annotation(
+            ann_by_object.setdefault(int(j), []).append(tb.annotation_row(
                 seed, index, key_index, int(j), sample_token, boxes[j], obj, origin, heading,
                 int(num_pts[j]), str(int(level[j]))))
-    _link(sample_rows)
+    tb.link(sample_rows)
     tables["sample"] += sample_rows
     for rows in chains.values():
-        _link(rows)
+        tb.link(rows)
         tables["sample_data"] += rows
     category_token = {row["name"]: row["token"] for row in tables["category"]}
     for j, anns in sorted(ann_by_object.items()):
-        _link(anns)
-        inst = _token(seed, "instance", index, j)
+        tb.link(anns)
+        inst = tb.token_of(seed, "instance", index, j)
         for a in anns:
             a["instance_token"] = inst
         tables["sample_annotation"] += anns
@@ -312,116 +257,9 @@ def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, nam
     return origin, heading, travel
 
 
-def _annotation(seed, index, key_index, j, sample_token, box, obj: sc.Objects, origin, heading,
-                num_pts: int, visibility: str) -> dict:
-    xy = origin + _rot2(heading) @ box[:2]
-    attribute = obj.attribute[j]
-    return {
-        "token": _token(seed, "ann", index, key_index, j),
-        "sample_token": sample_token,
-        "instance_token": "",
-        "visibility_token": visibility,
-        "attribute_tokens": [_token("attribute", attribute)] if attribute else [],
-        "translation": [float(xy[0]), float(xy[1]), float(box[2])],
-        "size": [float(box[4]), float(box[3]), float(box[5])],
-        "rotation": _yaw_quaternion(heading + box[6]),
-        "prev": "", "next": "",
-        "num_lidar_pts": num_pts,
-        "num_radar_pts": 0,
-        "dgfusion_hardness": obj.hardness[j],
-        "dgfusion_hard_kind": obj.hard_kind[j],
-    }
-
-
-def _static_tables(tables: dict) -> None:
-    """Category, attribute, visibility and sensor tables (tokens derived from names)."""
-    for i, name in enumerate(CATEGORIES):
-        tables["category"].append({"token": _token("category", name), "name": name,
-                                   "description": f"nuScenes category {name}", "index": i + 1})
-    for name in ATTRIBUTES:
-        tables["attribute"].append({"token": _token("attribute", name), "name": name,
-                                    "description": f"nuScenes attribute {name}"})
-    for token, level in VISIBILITY_LEVELS:
-        tables["visibility"].append({"token": token, "level": level,
-                                     "description": f"visibility of whole object is between {level[1:]} %"})
-    for ch in ("LIDAR_TOP",) + CAMERA_NAMES:
-        tables["sensor"].append({"token": _token("sensor", ch), "channel": ch,
-                                 "modality": "lidar" if ch == "LIDAR_TOP" else "camera"})
-
-
-def _calibrations(tables: dict, cfg: SyntheticConfig, index: int) -> dict[str, str]:
-    """One calibrated_sensor row per sensor and scene; returns channel -> token."""
-    out = {}
-    for ch in ("LIDAR_TOP",) + CAMERA_NAMES:
-        token = _token(cfg.seed, "calib", index, ch)
-        if ch == "LIDAR_TOP":
-            translation, rotation, intrinsic = list(LIDAR_TRANSLATION), _yaw_quaternion(LIDAR_YAW), []
-        else:
-            cam = _camera(ch, cfg.image_size)
-            translation = list(CAMERA_RIGS[ch][0])
-            rotation = [float(v) for v in Quaternion(matrix=cam.rotation).elements]
-            intrinsic = cam.intrinsic.tolist()
-        tables["calibrated_sensor"].append({"token": token, "sensor_token": _token("sensor", ch),
-                                            "translation": translation, "rotation": rotation,
-                                            "camera_intrinsic": intrinsic})
-        out[ch] = token
-    return out
-
-
-def _camera(channel: str, size: tuple[int, int]) -> ss.Camera:
-    """The ``channel`` camera for ``(H, W)`` images: nuScenes intrinsics scaled from 1600x900."""
-    _, yaw_deg, f, cx, cy = CAMERA_RIGS[channel]
-    h, w = size
-    sx, sy = w / 1600.0, h / 900.0
-    intrinsic = np.array([[f * sx, 0.0, cx * sx], [0.0, f * sy, cy * sy], [0.0, 0.0, 1.0]])
-    yaw = np.deg2rad(yaw_deg)
-    forward = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-    right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
-    down = np.array([0.0, 0.0, -1.0])
-    return ss.Camera(intrinsic, np.stack([right, down, forward], axis=1), (h, w))
-
-
 def _subset(s: ss.Surfaces, mask: np.ndarray) -> ss.Surfaces:
     return ss.Surfaces(s.box[mask], s.reflectivity[mask], s.lidar_pass[mask], s.contrast[mask],
                        s.colour[mask], s.pattern[mask], s.object_index[mask])
-
-
-def _sample_data(token, sample_token, calib_token, ts, key, filename, fmt, height, width) -> dict:
-    return {"token": token, "sample_token": sample_token, "ego_pose_token": token,
-            "calibrated_sensor_token": calib_token, "timestamp": int(ts), "fileformat": fmt,
-            "is_key_frame": bool(key), "height": int(height), "width": int(width), "filename": filename,
-            "prev": "", "next": ""}
-
-
-def _ego_pose(token: str, ts: int, origin: np.ndarray, heading: float, street_xy: np.ndarray) -> dict:
-    xy = origin + _rot2(heading) @ street_xy
-    return {"token": token, "timestamp": int(ts), "rotation": _yaw_quaternion(heading),
-            "translation": [float(xy[0]), float(xy[1]), 0.0]}
-
-
-def _link(rows: list[dict]) -> None:
-    """Fill ``prev`` / ``next`` of consecutive rows."""
-    for a, b in zip(rows[:-1], rows[1:]):
-        a["next"], b["prev"] = b["token"], a["token"]
-    for r in rows:
-        r.setdefault("prev", "")
-        r.setdefault("next", "")
-
-
-def _write_map(path: Path, streets: list, size: float) -> None:
-    """Semantic prior raster: 255 on road, parking and sidewalks of every street (0.1 m per pixel)."""
-    import cv2
-
-    n = int(np.ceil(size / 0.1))
-    mask = np.zeros((n, n), np.uint8)
-    for origin, heading, travel in streets:
-        corners = np.array([[-100.0, -sc.BUILDING_Y], [travel + 100.0, -sc.BUILDING_Y],
-                            [travel + 100.0, sc.BUILDING_Y], [-100.0, sc.BUILDING_Y]])
-        xy = origin + corners @ _rot2(heading).T
-        px = np.stack([xy[:, 0] / 0.1, n - xy[:, 1] / 0.1], 1)
-        cv2.fillPoly(mask, [np.round(px).astype(np.int32)], 255)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(mask).save(path, compress_level=1)
 
 
 def _write_bytes(path: Path, data: bytes) -> None:
@@ -432,19 +270,6 @@ def _write_bytes(path: Path, data: bytes) -> None:
 def _write_jpeg(path: Path, image: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(image).save(path, format="JPEG", quality=92)
-
-
-def _token(*parts) -> str:
-    return hashlib.md5("/".join(str(p) for p in parts).encode()).hexdigest()
-
-
-def _yaw_quaternion(yaw: float) -> list[float]:
-    return [float(np.cos(yaw / 2.0)), 0.0, 0.0, float(np.sin(yaw / 2.0))]
-
-
-def _rot2(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s], [s, c]])
 
 
 def _validate(scenes, samples_per_scene, seed, image_size, objects_per_scene, lidar_hard_fraction,

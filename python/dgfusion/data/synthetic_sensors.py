@@ -8,8 +8,9 @@ candidate (ray, box) pairs: a box's azimuth and elevation span for the LiDAR, it
 projected pixel rectangle for a camera; the nearest hit per ray wins (occlusion).
 
 Objects are cast as their *physical surface*, the annotation box shrunk by
-:data:`SURFACE_INSET` per side, so that returns with range noise still fall inside
-the annotation box, as real points fall inside nuScenes boxes.
+:data:`SURFACE_INSET` per side (not at the bottom, which stays on the ground), so
+that returns with range noise still fall inside the annotation box, as real
+points fall inside nuScenes boxes.
 """
 
 from __future__ import annotations
@@ -46,8 +47,10 @@ def scene_surfaces(scene: sc.Scene, t: float, pose: np.ndarray) -> Surfaces:
     """All boxes of ``scene`` at time ``t`` in the z-up frame ``pose = (x, y, z, yaw)`` (street frame)."""
     obj, cl = scene.objects, scene.clutter
     boxes = obj.boxes_at(t)
-    half = boxes[:, 3:6] / 2.0
-    boxes[:, 3:6] = 2.0 * (half - np.minimum(SURFACE_INSET, 0.2 * half))
+    inset = np.minimum(SURFACE_INSET, 0.2 * boxes[:, 3:6] / 2.0)
+    boxes[:, 3:5] -= 2.0 * inset[:, :2]
+    boxes[:, 5] -= inset[:, 2]  # the bottom stays on the ground
+    boxes[:, 2] -= inset[:, 2] / 2.0
     n, m = len(boxes), len(cl.box)
     return Surfaces(
         box=to_frame(np.concatenate([boxes, cl.box]), pose),
