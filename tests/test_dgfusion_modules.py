@@ -264,8 +264,14 @@ def test_pgie_matches_naive_algorithm_1_and_is_differentiable():
     torch.testing.assert_close(out.camera_bev[1], fc[1])
     assert out.eip_lidar.shape == (3, 4) and out.eip_camera.shape == (3, 4)
     torch.testing.assert_close(out.eip_camera, camera[0].features[[0, 1, 2], :4])
-    out.camera_bev.sum().backward()
-    assert pgie.point_squeeze.weight.grad.abs().sum() > 0 and fc.grad.abs().sum() > 0
+    # Gradients equal those of the loop (autograd through explicit indexing).
+    upstream = torch.randn(expected.shape, generator=gen, dtype=torch.float64)
+    params = (fc, pgie.point_squeeze.weight)
+    got = torch.autograd.grad((out.camera_bev * upstream).sum(), params)
+    want = torch.autograd.grad((expected * upstream).sum(), params)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w)
+    assert got[1].abs().sum() > 0
 
 
 def test_pgie_without_pairs_keeps_the_map_and_the_graph():
@@ -323,8 +329,14 @@ def test_igpe_matches_naive_algorithm_2_and_is_differentiable():
     expected = torch.stack([naive_igpe(fl[b], lidar[b], camera[b], l_hips[b], igpe.point_excitation) for b in range(3)])
     torch.testing.assert_close(out, expected)
     torch.testing.assert_close(out[2], fl[2])
-    out.sum().backward()
-    assert igpe.point_excitation.weight.grad.abs().sum() > 0 and fl.grad.abs().sum() > 0
+    # Gradients (through the Rust backward, the distances and the weights) equal the loop's.
+    upstream = torch.randn(expected.shape, generator=gen, dtype=torch.float64)
+    params = (fl, igpe.point_excitation.weight, igpe.point_excitation.bias)
+    got = torch.autograd.grad((out * upstream).sum(), params)
+    want = torch.autograd.grad((expected * upstream).sum(), params)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w)
+    assert got[1].abs().sum() > 0
 
 
 def test_igpe_without_pairs_keeps_the_map_and_the_graph():

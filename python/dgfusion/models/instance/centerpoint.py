@@ -200,7 +200,7 @@ class CenterPointHead(nn.Module):
                         kb[:, 3:6].clamp_min(1e-3).log(),
                         torch.sin(kb[:, 6:7]),
                         torch.cos(kb[:, 6:7]),
-                        kb[:, 7:9],
+                        torch.nan_to_num(kb[:, 7:9]),  # nuScenes has boxes without a velocity (NaN)
                     ),
                     dim=1,
                 )
