@@ -92,11 +92,12 @@ def test_devkit_loads_with_linked_tables(nusc, dataroot):
     assert mask.is_on_mask(ego["translation"][0], ego["translation"][1])[0]  # the ego drives on the road
 
 
-def test_detection_eval_of_ground_truth_gives_map_one(nusc, tmp_path):
+def _gt_as_results(nusc, scene_names: list[str], path: Path) -> None:
+    """Write the GT boxes of ``scene_names`` that the devkit keeps (points > 0) as a results JSON."""
     results = {}
-    val = {s["token"] for s in nusc.scene if s["name"] in nus_splits.mini_val}
+    wanted = {s["token"] for s in nusc.scene if s["name"] in scene_names}
     for sample in nusc.sample:
-        if sample["scene_token"] not in val:
+        if sample["scene_token"] not in wanted:
             continue
         boxes = []
         for token in sample["anns"]:
@@ -110,14 +111,32 @@ def test_detection_eval_of_ground_truth_gives_map_one(nusc, tmp_path):
                           "rotation": a["rotation"], "velocity": [float(v) for v in np.nan_to_num(velocity)],
                           "detection_name": name, "detection_score": 1.0, "attribute_name": attr})
         results[sample["token"]] = boxes
-    path = tmp_path / "results.json"
     meta = {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False}
     path.write_text(json.dumps({"meta": meta, "results": results}))
-    ev = DetectionEval(nusc, config_factory("detection_cvpr_2019"), str(path), eval_set="mini_val",
-                       output_dir=str(tmp_path), verbose=False)
+
+
+def test_detection_eval_of_ground_truth_gives_map_one(nusc, tmp_path):
+    _gt_as_results(nusc, list(nus_splits.mini_val), tmp_path / "results.json")
+    ev = DetectionEval(nusc, config_factory("detection_cvpr_2019"), str(tmp_path / "results.json"),
+                       eval_set="mini_val", output_dir=str(tmp_path), verbose=False)
     metrics, _ = ev.evaluate()
     assert metrics.mean_ap == pytest.approx(1.0)
     assert len(ev.gt_boxes.all) > 20
+
+
+def test_more_than_ten_scenes_make_a_trainval_set_the_devkit_evaluates(tmp_path):
+    root = synthetic.make_dataset(tmp_path / "tv", scenes=11, samples_per_scene=1, seed=2, image_size=(32, 56),
+                                  objects_per_scene=12, lidar_hard_fraction=0.0, camera_hard_fraction=0.0)
+    splits = json.loads((root / "splits.json").read_text())
+    assert (splits["version"], len(splits["train"]), len(splits["val"])) == ("v1.0-trainval", 9, 2)
+    nusc = NuScenes("v1.0-trainval", str(root), verbose=False)
+    _gt_as_results(nusc, splits["val"], tmp_path / "results.json")
+    ev = DetectionEval(nusc, config_factory("detection_cvpr_2019"), str(tmp_path / "results.json"),
+                       eval_set="val", output_dir=str(tmp_path), verbose=False)
+    metrics, _ = ev.evaluate()
+    present = {b.detection_name for b in ev.gt_boxes.all}
+    assert len(present) >= 5
+    assert all(metrics.get_label_ap(name, 2.0) == pytest.approx(1.0) for name in present)
 
 
 def test_num_lidar_pts_counts_points_inside_boxes_in_sensor_frame(nusc, dataroot):
@@ -270,6 +289,10 @@ def test_cli_writes_a_dataset_and_rejects_bad_input(tmp_path):
                           ({"image_size": (0, 10)}, "image_size")):
         with pytest.raises(ValueError, match=match):
             synthetic.make_dataset(tmp_path / "bad", **kwargs)
+    with pytest.raises(TypeError, match="scenes"):
+        synthetic.make_dataset(tmp_path / "bad", scenes=2.5)
+    with pytest.raises(TypeError, match="camera_hard_fraction"):
+        synthetic.make_dataset(tmp_path / "bad", camera_hard_fraction="0.2")
     blocker = tmp_path / "file"
     blocker.write_text("x")
     with pytest.raises(ValueError, match="not a directory"):

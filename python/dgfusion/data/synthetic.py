@@ -283,9 +283,12 @@ def _validate(scenes, samples_per_scene, seed, image_size, objects_per_scene, li
             raise ValueError(f"{name} must be positive, got {value}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    if len(tuple(image_size)) != 2 or any(int(v) != v or v < 16 for v in image_size):
+    size = tuple(image_size) if isinstance(image_size, (tuple, list)) else ()
+    if len(size) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 16 for v in size):
         raise ValueError(f"image_size must be (H, W) ints >= 16, got {image_size!r}")
     for name, value in (("lidar_hard_fraction", lidar_hard_fraction), ("camera_hard_fraction", camera_hard_fraction)):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)):
+            raise TypeError(f"{name} must be a number, got {type(value).__name__}")
         if not 0.0 <= float(value) <= 1.0:
             raise ValueError(f"{name} must be in [0, 1], got {value}")
     if lidar_hard_fraction + camera_hard_fraction > 1.0:
