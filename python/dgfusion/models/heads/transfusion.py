@@ -47,10 +47,13 @@ def encode_boxes(boxes: torch.Tensor, grid: BevGrid) -> torch.Tensor:
 
 
 def decode_boxes(codes: torch.Tensor, grid: BevGrid) -> torch.Tensor:
-    """Box codes ``(..., 10)`` -> LiDAR boxes ``(..., 9)``; inverse of :func:`encode_boxes`."""
+    """Box codes ``(..., 10)`` -> LiDAR boxes ``(..., 9)``; inverse of :func:`encode_boxes`.
+
+    Log sizes are clamped to [-10, 10] so an untrained head never emits infinite boxes.
+    """
     xy = grid.to_metric(codes[..., [1, 0]])
     yaw = torch.atan2(codes[..., 6:7], codes[..., 7:8])
-    return torch.cat((xy, codes[..., 2:3], codes[..., 3:6].exp(), yaw, codes[..., 8:10]), dim=-1)
+    return torch.cat((xy, codes[..., 2:3], codes[..., 3:6].clamp(-10.0, 10.0).exp(), yaw, codes[..., 8:10]), dim=-1)
 
 
 def bev_positions(grid: BevGrid) -> torch.Tensor:
