@@ -49,8 +49,13 @@ image size if larger). Two extra fields, ignored by the devkit:
   85% of the LiDAR beams pass through its gaps).
 
 Exactly ``round(fraction * objects_per_scene)`` objects per scene get each hard
-label (a few may fail to find room and be dropped). Instances with 0 points are
-kept (the devkit's GT filter drops them at evaluation, as for real data).
+label (a few may fail to find room and be dropped); the one-per-class objects
+placed near the ego path are easy where the fractions allow, so hard instances
+come mostly from the frequent classes. Instances with 0 points are kept (the
+devkit's GT filter drops them at evaluation, as for real data). Natural
+occlusion comes on top of the designed hardness: in a 10 x 10 set (seed 0,
+defaults) about 30 annotations per keyframe, 19% of the easy ones within 40 m
+have no points and 24% visibility level 1.
 The same arguments give the same bytes.
 """
 

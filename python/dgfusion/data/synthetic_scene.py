@@ -169,7 +169,7 @@ def generate_scene(
         near_path = i < len(names)
         for _ in range(200 if near_path else 60):
             cand = _propose(rng, name, hard, ego_speed, length, near_path)
-            if cand is not None and placed.free(cand["box"], cand["velocity"]):
+            if placed.free(cand["box"], cand["velocity"]):
                 hedge = _hedge_for(cand["box"]) if cand["kind"] == "occluded" else None
                 if hedge is not None and not placed.free(hedge, np.zeros(2)):
                     continue
@@ -184,8 +184,8 @@ def generate_scene(
     return Scene(ego_speed, duration, _objects(rows), _with_hedges(clutter, hedges))
 
 
-def _propose(rng, name: str, hard: str, ego_speed: float, length: float, near_path: bool) -> dict | None:
-    """One candidate placement of a ``name`` object of hardness ``hard``, or None."""
+def _propose(rng, name: str, hard: str, ego_speed: float, length: float, near_path: bool) -> dict:
+    """One candidate placement (not yet checked for overlap) of a ``name`` object of hardness ``hard``."""
     spec = CLASS_SPECS[name]
     kind = "none"
     if hard == "lidar_hard":
