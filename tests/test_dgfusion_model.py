@@ -68,7 +68,10 @@ def test_training_step_with_empty_eip_weights_the_head_losses():
     sum(losses.values()).backward()
     assert model.ifg.lidar_head.shared[0].weight.grad.abs().sum() > 0
     assert model.ifg.camera_head.shared[0].weight.grad.abs().sum() > 0
-    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    # Every parameter is in the graph even without pairs (so DDP needs no unused-parameter search).
+    unused = [name for name, p in model.named_parameters() if p.grad is None]
+    assert not unused, unused
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters())
 
 
 @pytest.mark.slow
