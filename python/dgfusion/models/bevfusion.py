@@ -5,6 +5,13 @@ override :meth:`BEVFusion.enhance`. Shapes, all on :attr:`BEVFusion.bev_grid`
 (``H x W``): ``F_L (B, lidar.out_channels, H, W)``, ``F_C (B, camera.out_channels,
 H, W)``, fused ``(B, fuser.out_channels, H, W)``, backbone output ``(B,
 sum(backbone.num_upsample_filters), H, W)``.
+
+Choices where the sources leave room: ``F_C`` is pooled on the LSS grid and
+downsampled onto the LiDAR grid (checked to coincide by
+:func:`~dgfusion.models.config.check_detector_config`); the fuser concatenates
+camera first (BEVFusion's order); the head works on that same grid (the SECONDFPN
+brings every stage back to stride 1), so ``bev_grid`` is the grid of ``F_L``,
+``F_C`` and the head alike.
 """
 
 from __future__ import annotations
