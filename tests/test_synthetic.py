@@ -173,6 +173,12 @@ def test_scene_names_follow_the_devkit_splits():
     assert set(record["train"]) <= set(nus_splits.train) and names == record["train"] + record["val"]
 
 
+def test_visibility_levels_bin_the_visible_fraction():
+    projected = np.array([0, 10, 10, 10, 10, 10, 10])
+    visible = np.array([0, 0, 4, 5, 6, 8, 10])
+    assert synthetic.visibility_level(projected, visible).tolist() == [1, 1, 2, 2, 3, 4, 4]
+
+
 def test_hard_fractions_are_exact_per_scene():
     rng = np.random.default_rng(0)
     scene = sc.generate_scene(rng, 4.95, 40, 0.25, 0.15)

@@ -134,7 +134,7 @@ def make_dataset(
     tables: dict[str, list[dict]] = {name: [] for name in TABLES}
     tb.static_tables(tables)
     duration = (cfg.samples_per_scene * KEYFRAME_EVERY - 1) * LIDAR_PERIOD_US * 1e-6
-    map_size = 9.0 * duration + 2 * 100.0 + 40.0  # the longest street plus clutter and margin
+    map_size = sc.MAX_EGO_SPEED * duration + 2 * 100.0 + 40.0  # the longest street plus clutter and margin
     map_token = tb.token_of(cfg.seed, "map")
     streets = []
     scene_iter = range(cfg.scenes)
@@ -143,7 +143,7 @@ def make_dataset(
 
         scene_iter = tqdm(scene_iter, desc="scenes")
     for i in scene_iter:
-        streets.append(_write_scene(root, tables, cfg, i, names[i], duration, map_size, map_token))
+        streets.append(_write_scene(root, tables, cfg, i, names[i], duration, map_size))
     tables["map"].append({
         "token": map_token, "log_tokens": [log["token"] for log in tables["log"]],
         "category": "semantic_prior", "filename": f"maps/{map_token}.png",
@@ -159,7 +159,7 @@ def make_dataset(
 
 
 def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, name: str, duration: float,
-                 map_size: float, map_token: str) -> tuple[np.ndarray, float, float]:
+                 map_size: float) -> tuple[np.ndarray, float, float]:
     """Generate one scene, write its sensor files and append its table rows.
 
     Returns the street's global placement ``(origin (2,), heading, ego travel)`` for the map.
@@ -177,9 +177,7 @@ def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, nam
     tables["log"].append({"token": log_token, "logfile": logfile, "vehicle": "synth",
                           "date_captured": "2026-01-01", "location": "synthetic-city"})
     calib = tb.calibrations(tables, cfg.seed, cfg.image_size, index)
-    cameras = {ch: tb.camera(ch, cfg.image_size) for ch in CAMERA_NAMES}
-    vis_cameras = {ch: tb.camera(ch, VISIBILITY_SIZE) for ch in CAMERA_NAMES}
-    use_image_for_vis = cfg.image_size[0] >= VISIBILITY_SIZE[0] and cfg.image_size[1] >= VISIBILITY_SIZE[1]
+    cameras = {ch: (tb.camera(ch, cfg.image_size), tb.camera(ch, VISIBILITY_SIZE)) for ch in CAMERA_NAMES}
     base_ts = BASE_TIMESTAMP_US + index * 100_000_000
     chains: dict[str, list[dict]] = {}
     sample_rows: list[dict] = []
@@ -215,16 +213,8 @@ def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, nam
         visible = np.zeros(len(boxes), np.int64)
         for ch in CAMERA_NAMES:
             offset = CAMERA_TIME_OFFSETS_US[ch]
-            tc = t + offset * 1e-6
-            cam_xy = scene.ego_xy(tc)
-            trans = CAMERA_RIGS[ch][0]
-            pose = np.array([cam_xy[0] + trans[0], cam_xy[1] + trans[1], trans[2], 0.0])
-            surf = ss.scene_surfaces(scene, tc, pose)
-            img_rng = np.random.default_rng([seed, index, k, 1 + CAMERA_NAMES.index(ch)])
-            image, proj, vis = ss.render(cameras[ch], surf, -trans[2], pose, img_rng, len(boxes))
-            if not use_image_for_vis:
-                occluders = surf.pattern != 20  # buildings stand behind every object
-                _, proj, vis = ss.render(vis_cameras[ch], _subset(surf, occluders), -trans[2], pose, None, len(boxes))
+            rng_c = np.random.default_rng([seed, index, k, 1 + CAMERA_NAMES.index(ch)])
+            image, proj, vis, cam_xy = _render_camera(scene, ch, *cameras[ch], t + offset * 1e-6, rng_c, len(boxes))
             projected += proj
             visible += vis
             cam_file = f"samples/{ch}/{logfile}__{ch}__{ts + offset}.jpg"
@@ -234,8 +224,7 @@ def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, nam
                 cam_sd, sample_token, calib[ch], ts + offset, True, cam_file, "jpg",
                 cfg.image_size[0], cfg.image_size[1]))
             tables["ego_pose"].append(tb.ego_pose_row(cam_sd, ts + offset, origin, heading, cam_xy))
-        fraction = np.where(projected > 0, visible / np.maximum(projected, 1), 0.0)
-        level = 1 + (fraction >= 0.4).astype(int) + (fraction >= 0.6) + (fraction >= 0.8)
+        level = visibility_level(projected, visible)
         for j in np.flatnonzero(in_range):
             ann_by_object.setdefault(int(j), []).append(tb.annotation_row(
                 seed, index, key_index, int(j), sample_token, boxes[j], obj, origin, heading,
@@ -245,6 +234,45 @@ def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, nam
     for rows in chains.values():
         tb.link(rows)
         tables["sample_data"] += rows
+    _append_instances(tables, seed, index, obj, ann_by_object)
+    tables["scene"].append({"token": scene_token, "log_token": log_token, "nbr_samples": len(sample_rows),
+                            "first_sample_token": sample_rows[0]["token"],
+                            "last_sample_token": sample_rows[-1]["token"], "name": name,
+                            "description": f"synthetic street, seed {seed}, ego {scene.ego_speed:.1f} m/s"})
+    return origin, heading, travel
+
+
+def _render_camera(scene: sc.Scene, channel: str, camera: ss.Camera, vis_camera: ss.Camera, t: float,
+                   rng: np.random.Generator, num_objects: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Render ``channel`` at time ``t``: image, per-object projected and visible pixels, ego position.
+
+    Visibility is counted on the image's own z-buffer when it is at least
+    :data:`VISIBILITY_SIZE`, else on a box-only z-buffer at that size (buildings
+    are left out: they stand behind every object).
+    """
+    ego_xy = scene.ego_xy(t)
+    trans = CAMERA_RIGS[channel][0]
+    pose = np.array([ego_xy[0] + trans[0], ego_xy[1] + trans[1], trans[2], 0.0])
+    surf = ss.scene_surfaces(scene, t, pose)
+    image, projected, visible = ss.render(camera, surf, -trans[2], pose, rng, num_objects)
+    if camera.size[0] < vis_camera.size[0] or camera.size[1] < vis_camera.size[1]:
+        occluders = _subset(surf, surf.pattern != 20)
+        _, projected, visible = ss.render(vis_camera, occluders, -trans[2], pose, None, num_objects)
+    return image, projected, visible, ego_xy
+
+
+def visibility_level(projected: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """nuScenes visibility levels ``(N,)`` 1-4 from pixel counts over the six cameras.
+
+    Level 1: 0-40% of the object's pixels visible, 2: 40-60%, 3: 60-80%, 4: 80-100%;
+    an object no camera pixel meets is level 1.
+    """
+    fraction = np.where(projected > 0, visible / np.maximum(projected, 1), 0.0)
+    return 1 + (fraction >= 0.4).astype(int) + (fraction >= 0.6) + (fraction >= 0.8)
+
+
+def _append_instances(tables: dict, seed: int, index: int, obj: sc.Objects, ann_by_object: dict[int, list[dict]]) -> None:
+    """Link each object's annotations and add them with their instance rows."""
     category_token = {row["name"]: row["token"] for row in tables["category"]}
     for j, anns in sorted(ann_by_object.items()):
         tb.link(anns)
@@ -255,11 +283,6 @@ def _write_scene(root: Path, tables: dict, cfg: SyntheticConfig, index: int, nam
         tables["instance"].append({"token": inst, "category_token": category_token[obj.category[j]],
                                    "nbr_annotations": len(anns), "first_annotation_token": anns[0]["token"],
                                    "last_annotation_token": anns[-1]["token"]})
-    tables["scene"].append({"token": scene_token, "log_token": log_token, "nbr_samples": len(sample_rows),
-                            "first_sample_token": sample_rows[0]["token"],
-                            "last_sample_token": sample_rows[-1]["token"], "name": name,
-                            "description": f"synthetic street, seed {seed}, ego {scene.ego_speed:.1f} m/s"})
-    return origin, heading, travel
 
 
 def _subset(s: ss.Surfaces, mask: np.ndarray) -> ss.Surfaces:

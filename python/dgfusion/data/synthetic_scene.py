@@ -22,6 +22,7 @@ import numpy as np
 from dgfusion.conventions import CLASS_NAMES
 
 EGO_LANE_Y = -1.75
+MAX_EGO_SPEED = 9.0  # [m/s]; the ego speed is uniform in [5, MAX_EGO_SPEED]
 EGO_SIZE = (4.9, 2.0, 1.8)  # l, w, h of the ego car, kept clear of objects
 ROAD_HALF_WIDTH = 7.0
 PARKING_Y = 8.2
@@ -139,7 +140,7 @@ def generate_scene(
     object is placed by its class and hardness (rejection sampling against
     overlap with everything placed so far, over the whole scene duration).
     """
-    ego_speed = float(rng.uniform(5.0, 9.0))
+    ego_speed = float(rng.uniform(5.0, MAX_EGO_SPEED))
     length = ego_speed * duration
     n_lidar = int(round(lidar_hard_fraction * num_objects))
     n_camera = int(round(camera_hard_fraction * num_objects))
