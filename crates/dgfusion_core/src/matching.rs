@@ -25,7 +25,7 @@ use rayon::prelude::*;
 use crate::boxes::Box3d;
 use crate::error::{Error, Result};
 use crate::grouping::GroupTable;
-use crate::iou::iou_bev_matrix;
+use crate::iou;
 use crate::threads;
 
 /// One modality's instances: `boxes[n]`, `features` row-major `(n, width)`, `labels[n]`.
@@ -115,8 +115,7 @@ pub fn match_instances(lidar: &Instances, camera: &Instances, iou_threshold: f32
     let lidar_groups = groups.groups_of(LIDAR_ARGUMENTS.labels, lidar.labels)?;
     let camera_groups = groups.groups_of(CAMERA_ARGUMENTS.labels, camera.labels)?;
 
-    let iou = iou_bev_matrix(lidar.boxes, camera.boxes);
-    let candidates = lidar_dominant_pairs(&iou, lidar.len(), camera.len(), iou_threshold);
+    let candidates = lidar_dominant_pairs(&best_camera(lidar.boxes, camera.boxes), camera.len(), iou_threshold);
     let easy: Vec<(usize, usize, f32)> = candidates.into_iter().filter(|&(i, j, _)| lidar_groups[i] == camera_groups[j]).collect();
 
     let mut out = Matches {
@@ -151,26 +150,71 @@ pub fn match_instances(lidar: &Instances, camera: &Instances, iou_threshold: f32
     Ok(out)
 }
 
-/// Stage 1 before the group filter, on a row-major `(n_lidar, n_camera)` IoU matrix.
+/// Stage 1's candidate of every LiDAR box: `(j, IoU)` with `j` the first argmax of its
+/// row of the rotated BEV IoU matrix [`iou::iou_bev_matrix`] (`(0, 0.0)` when the row
+/// is all zeros); empty when there are no camera boxes.
 ///
-/// Returns `(lidar, camera, iou)` sorted by LiDAR index: each LiDAR row's first
-/// argmax column, kept when `iou >= threshold`, and for a column kept by several rows
-/// only the row of highest IoU (ties: lowest row). NaN entries never win.
-pub fn lidar_dominant_pairs(iou: &[f32], n_lidar: usize, n_camera: usize, threshold: f32) -> Vec<(usize, usize, f32)> {
-    debug_assert_eq!(iou.len(), n_lidar * n_camera);
-    if n_camera == 0 {
+/// The same answer without the matrix: `iou::iou_rect` runs only on the pairs whose
+/// axis-aligned footprints overlap (a sweep over the camera boxes sorted by `x_min`);
+/// every other pair has disjoint footprints and IoU exactly 0. With proposals spread
+/// over a scene this skips almost all of the `N_L * N_C` pairs.
+pub fn best_camera(lidar: &[Box3d], camera: &[Box3d]) -> Vec<(usize, f32)> {
+    if camera.is_empty() {
         return Vec::new();
     }
-    // owner[j] = (lidar, iou) of the current winner of camera column j.
-    let mut owner: Vec<Option<(usize, f32)>> = vec![None; n_camera];
-    for (i, row) in iou.chunks_exact(n_camera).enumerate() {
-        let mut best: Option<(usize, f32)> = None;
-        for (j, &v) in row.iter().enumerate() {
-            if !v.is_nan() && best.is_none_or(|(_, b)| v > b) {
-                best = Some((j, v));
+    let (rl, rc) = (iou::prepare(lidar), iou::prepare(camera));
+    let (al, ac): (Vec<[f64; 4]>, Vec<[f64; 4]>) = (lidar.iter().map(aabb).collect(), camera.iter().map(aabb).collect());
+    let mut order: Vec<usize> = (0..camera.len()).collect();
+    order.sort_unstable_by(|&a, &b| ac[a][0].total_cmp(&ac[b][0]));
+    let x_min: Vec<f64> = order.iter().map(|&j| ac[j][0]).collect();
+    let widest = ac.iter().map(|b| b[2] - b[0]).fold(0.0f64, f64::max);
+    let row = |i: usize| {
+        let a = &al[i];
+        let lo = x_min.partition_point(|&x| x < a[0] - widest);
+        let hi = x_min.partition_point(|&x| x <= a[2]);
+        let mut best = (0usize, 0.0f32);
+        for &j in &order[lo..hi] {
+            let b = &ac[j];
+            if b[2] >= a[0] && b[1] <= a[3] && a[1] <= b[3] {
+                let v = iou::iou_rect(&rl[i], &rc[j]);
+                // Candidates come in x order: ties go to the lower index explicitly.
+                if v > best.1 || (v == best.1 && j < best.0) {
+                    best = (j, v);
+                }
             }
         }
-        let Some((j, v)) = best else { continue };
+        best
+    };
+    if lidar.len() * camera.len() >= PARALLEL_PAIRS {
+        threads::install(|| (0..lidar.len()).into_par_iter().map(row).collect())
+    } else {
+        (0..lidar.len()).map(row).collect()
+    }
+}
+
+/// Above this many box pairs the IoU rows are split across threads.
+const PARALLEL_PAIRS: usize = 1 << 18;
+
+/// Axis-aligned BEV bounds `(x_min, y_min, x_max, y_max)` of a box, widened by a
+/// margin far above rounding so they contain the corners `iou` computes.
+fn aabb(b: &Box3d) -> [f64; 4] {
+    let (hx, hy) = ((b.dx as f64).abs() * 0.5, (b.dy as f64).abs() * 0.5);
+    let (s, c) = (b.yaw as f64).sin_cos();
+    let (ex, ey) = (hx * c.abs() + hy * s.abs(), hx * s.abs() + hy * c.abs());
+    let (x, y) = (b.x as f64, b.y as f64);
+    let margin = 1e-6 * (1.0 + x.abs().max(y.abs()) + ex + ey);
+    [x - ex - margin, y - ey - margin, x + ex + margin, y + ey + margin]
+}
+
+/// Stage 1 before the group filter, from each LiDAR row's first argmax `(j, IoU)`.
+///
+/// Returns `(lidar, camera, iou)` sorted by LiDAR index: the candidates with
+/// `iou >= threshold`, and for a camera index kept by several rows only the row of
+/// highest IoU (ties: lowest row). NaN IoUs are never kept.
+pub fn lidar_dominant_pairs(best: &[(usize, f32)], n_camera: usize, threshold: f32) -> Vec<(usize, usize, f32)> {
+    // owner[j] = (lidar, iou) of the current winner of camera j.
+    let mut owner: Vec<Option<(usize, f32)>> = vec![None; n_camera];
+    for (i, &(j, v)) in best.iter().enumerate() {
         if v >= threshold && owner[j].is_none_or(|(_, w)| v > w) {
             owner[j] = Some((i, v));
         }
@@ -192,7 +236,7 @@ fn unmatched(n: usize, matched: &[usize]) -> Vec<usize> {
 /// Logical SIMD width of the dot products: element `d` of a row goes to lane `d % LANES`.
 pub const LANES: usize = 16;
 /// Query rows per register tile.
-const TILE_Q: usize = 4;
+const TILE_Q: usize = 3;
 /// Reference rows per register tile.
 const TILE_R: usize = 4;
 /// Above this many multiply-adds the queries are split across threads.
@@ -200,23 +244,50 @@ const PARALLEL_WORK: usize = 1 << 22;
 
 /// `(t, dot)` per query: the first `t` maximising `<features[queries[q]], features[refs[t]]>`.
 ///
-/// `refs` must not be empty. Dot products follow [`dot_lanes`].
+/// `refs` must not be empty. Dot products follow [`dot_lanes`]; NaN (from `inf - inf`)
+/// never wins over a number.
 pub fn most_similar(features: &[f32], width: usize, queries: &[usize], refs: &[usize]) -> Vec<(usize, f32)> {
-    assert!(!refs.is_empty(), "most_similar needs at least one reference row");
     let parallel = queries.len() * refs.len() * width >= PARALLEL_WORK;
-    let dots = dot_matrix(features, width, queries, refs, parallel);
-    dots.chunks_exact(refs.len())
-        .map(|row| {
-            let mut best = (0, row[0]);
-            for (t, &v) in row.iter().enumerate().skip(1) {
-                // `>` keeps the first maximum and never picks NaN (from inf - inf) over a number.
-                if v > best.1 || (best.1.is_nan() && !v.is_nan()) {
-                    best = (t, v);
+    most_similar_with(features, width, queries, refs, parallel)
+}
+
+fn most_similar_with(features: &[f32], width: usize, queries: &[usize], refs: &[usize], parallel: bool) -> Vec<(usize, f32)> {
+    assert!(!refs.is_empty(), "most_similar needs at least one reference row");
+    let (nq, nr) = (queries.len(), refs.len());
+    let mut out = vec![(0usize, f32::NAN); nq];
+    if nq == 0 {
+        return out;
+    }
+    // Zero padding of rows and width adds exact zeros, so it does not change the sums.
+    let pw = width.div_ceil(LANES).max(1) * LANES;
+    let q = pack(features, width, queries, TILE_Q, pw);
+    let r = pack(features, width, refs, TILE_R, pw);
+    let kernel = tile_kernel();
+    let work = |(qb, best): (usize, &mut [(usize, f32)])| {
+        let qs = &q[qb * TILE_Q * pw..(qb + 1) * TILE_Q * pw];
+        let mut tile = [[0.0f32; TILE_R]; TILE_Q];
+        for rb in 0..nr.div_ceil(TILE_R) {
+            kernel(qs, &r[rb * TILE_R * pw..(rb + 1) * TILE_R * pw], pw, &mut tile);
+            for (b, row) in best.iter_mut().zip(&tile) {
+                for (ri, &v) in row.iter().enumerate().take(nr - rb * TILE_R) {
+                    // Visiting t in increasing order, `>` keeps the first maximum.
+                    if v > b.1 || (b.1.is_nan() && !v.is_nan()) {
+                        *b = (rb * TILE_R + ri, v);
+                    }
                 }
             }
-            best
-        })
-        .collect()
+        }
+        // All dots NaN: the first reference, as a row scan would give.
+        for b in best.iter_mut().filter(|b| b.1.is_nan()) {
+            b.0 = 0;
+        }
+    };
+    if parallel {
+        threads::install(|| out.par_chunks_mut(TILE_Q).enumerate().for_each(work));
+    } else {
+        out.chunks_mut(TILE_Q).enumerate().for_each(work);
+    }
+    out
 }
 
 /// Reference dot product in the kernel's order.
@@ -253,41 +324,6 @@ fn pack(features: &[f32], width: usize, rows: &[usize], tile: usize, padded_widt
     out
 }
 
-/// Row-major `(queries.len(), refs.len())` dot products in the order of [`dot_lanes`]
-/// (zero padding adds exact zeros, so it does not change the sums).
-fn dot_matrix(features: &[f32], width: usize, queries: &[usize], refs: &[usize], parallel: bool) -> Vec<f32> {
-    let (nq, nr) = (queries.len(), refs.len());
-    let mut out = vec![0.0f32; nq * nr];
-    if nq == 0 || nr == 0 {
-        return out;
-    }
-    let pw = width.div_ceil(LANES).max(1) * LANES;
-    let q = pack(features, width, queries, TILE_Q, pw);
-    let r = pack(features, width, refs, TILE_R, pw);
-    let nr_pad = r.len() / pw;
-    let kernel = tile_kernel();
-    let work = |(qb, out_rows): (usize, &mut [f32])| {
-        let qs = &q[qb * TILE_Q * pw..(qb + 1) * TILE_Q * pw];
-        let mut tile = [[0.0f32; TILE_R]; TILE_Q];
-        for rb in 0..nr_pad / TILE_R {
-            kernel(qs, &r[rb * TILE_R * pw..(rb + 1) * TILE_R * pw], pw, &mut tile);
-            for (qi, row) in out_rows.chunks_exact_mut(nr).enumerate() {
-                for (ri, v) in tile[qi].iter().enumerate() {
-                    if let Some(o) = row.get_mut(rb * TILE_R + ri) {
-                        *o = *v;
-                    }
-                }
-            }
-        }
-    };
-    if parallel {
-        threads::install(|| out.par_chunks_mut(TILE_Q * nr).enumerate().for_each(work));
-    } else {
-        out.chunks_mut(TILE_Q * nr).enumerate().for_each(work);
-    }
-    out
-}
-
 type TileKernel = fn(&[f32], &[f32], usize, &mut [[f32; TILE_R]; TILE_Q]);
 
 /// The fastest tile kernel this CPU runs; all give identical results.
@@ -306,10 +342,35 @@ fn tile_kernel() -> TileKernel {
     tile_generic
 }
 
+/// [`tile_generic`] with explicit AVX-512 registers: one `zmm` per lane vector, the four
+/// reference vectors loaded once per step (LLVM otherwise re-loads them per query row).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn tile_avx512(q: &[f32], r: &[f32], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
-    tile_generic(q, r, pw, out)
+    use std::arch::x86_64::*;
+    assert!(q.len() >= TILE_Q * pw && r.len() >= TILE_R * pw && pw % LANES == 0);
+    let (qp, rp) = (q.as_ptr(), r.as_ptr());
+    // Flat accumulators with constant indices after unrolling, so they all stay in registers.
+    let mut acc = [_mm512_setzero_ps(); TILE_Q * TILE_R];
+    for d in (0..pw).step_by(LANES) {
+        // SAFETY: every offset `row * pw + d + 15` is below the lengths asserted above.
+        let rv: [__m512; TILE_R] = std::array::from_fn(|ri| unsafe { _mm512_loadu_ps(rp.add(ri * pw + d)) });
+        let qv: [__m512; TILE_Q] = std::array::from_fn(|qi| unsafe { _mm512_loadu_ps(qp.add(qi * pw + d)) });
+        for qi in 0..TILE_Q {
+            for ri in 0..TILE_R {
+                acc[qi * TILE_R + ri] = _mm512_fmadd_ps(qv[qi], rv[ri], acc[qi * TILE_R + ri]);
+            }
+        }
+    }
+    for (o, acc_q) in out.iter_mut().zip(acc.chunks_exact(TILE_R)) {
+        for (v, &x) in o.iter_mut().zip(acc_q) {
+            // The steps of `reduce_lanes` on registers: lanes l + 8, l + 4, l + 2, l + 1.
+            let s8 = _mm256_add_ps(_mm512_castps512_ps256(x), _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(x), 1)));
+            let s4 = _mm_add_ps(_mm256_castps256_ps128(s8), _mm256_extractf128_ps(s8, 1));
+            let s2 = _mm_add_ps(s4, _mm_movehl_ps(s4, s4));
+            *v = _mm_cvtss_f32(_mm_add_ss(s2, _mm_shuffle_ps(s2, s2, 1)));
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -322,14 +383,20 @@ unsafe fn tile_avx2(q: &[f32], r: &[f32], pw: usize, out: &mut [[f32; TILE_R]; T
 /// (`pw` a multiple of [`LANES`]), kept in `TILE_Q * TILE_R` lane accumulators.
 #[inline(always)]
 fn tile_generic(q: &[f32], r: &[f32], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
+    let steps = pw / LANES;
+    // Rows as `steps` lane vectors each, so the loop below indexes without bounds checks.
+    let (qv, _) = q[..TILE_Q * pw].as_chunks::<LANES>();
+    let (rv, _) = r[..TILE_R * pw].as_chunks::<LANES>();
+    let qs: [&[[f32; LANES]]; TILE_Q] = std::array::from_fn(|i| &qv[i * steps..(i + 1) * steps]);
+    let rs: [&[[f32; LANES]]; TILE_R] = std::array::from_fn(|i| &rv[i * steps..(i + 1) * steps]);
     let mut acc = [[[0.0f32; LANES]; TILE_R]; TILE_Q];
-    for d in (0..pw).step_by(LANES) {
-        let rv: [&[f32; LANES]; TILE_R] = std::array::from_fn(|ri| r[ri * pw + d..ri * pw + d + LANES].try_into().unwrap());
+    for d in 0..steps {
         for qi in 0..TILE_Q {
-            let qv: &[f32; LANES] = q[qi * pw + d..qi * pw + d + LANES].try_into().unwrap();
+            let a = &qs[qi][d];
             for ri in 0..TILE_R {
+                let b = &rs[ri][d];
                 for l in 0..LANES {
-                    acc[qi][ri][l] = qv[l].mul_add(rv[ri][l], acc[qi][ri][l]);
+                    acc[qi][ri][l] = a[l].mul_add(b[l], acc[qi][ri][l]);
                 }
             }
         }
@@ -357,9 +424,16 @@ mod tests {
         match_instances(&lidar, &camera, thr, &GroupTable::from_strategy(s))
     }
 
+    /// First argmax of every row of a row-major matrix (the reference for `best_camera`).
+    fn row_argmax(iou: &[f32], m: usize) -> Vec<(usize, f32)> {
+        iou.chunks_exact(m)
+            .map(|row| row.iter().enumerate().fold((0, row[0]), |b, (j, &v)| if v > b.1 { (j, v) } else { b }))
+            .collect()
+    }
+
     #[test]
     fn stage1_conflicts_ties_and_threshold() {
-        // Rows: lidar 0..4, columns: camera 0..3.
+        // Rows: lidar 0..5, columns: camera 0..3.
         #[rustfmt::skip]
         let iou = [
             0.8, 0.8, 0.0, // tie -> column 0
@@ -368,13 +442,13 @@ mod tests {
             0.0, 0.0, 0.75, // tie on column 2: lowest lidar (2) wins
             0.0, 0.69, 0.0, // below threshold
         ];
-        let pairs = lidar_dominant_pairs(&iou, 5, 3, 0.7);
-        assert_eq!(pairs, vec![(1, 0, 0.9), (2, 2, 0.75)]);
-        assert!(lidar_dominant_pairs(&[], 0, 3, 0.7).is_empty());
-        assert!(lidar_dominant_pairs(&[], 4, 0, 0.7).is_empty());
-        // NaN never wins; all-zero rows match column 0 only when the threshold allows it.
-        assert_eq!(lidar_dominant_pairs(&[f32::NAN, 0.8], 1, 2, 0.7), vec![(0, 1, 0.8)]);
-        assert_eq!(lidar_dominant_pairs(&[0.0, 0.0], 1, 2, 0.0), vec![(0, 0, 0.0)]);
+        let best = row_argmax(&iou, 3);
+        assert_eq!(best[0], (0, 0.8));
+        assert_eq!(lidar_dominant_pairs(&best, 3, 0.7), vec![(1, 0, 0.9), (2, 2, 0.75)]);
+        assert!(lidar_dominant_pairs(&[], 3, 0.7).is_empty());
+        // All-zero rows match column 0 only when the threshold allows it; NaN never.
+        assert_eq!(lidar_dominant_pairs(&[(0, 0.0)], 2, 0.0), vec![(0, 0, 0.0)]);
+        assert!(lidar_dominant_pairs(&[(1, f32::NAN)], 2, 0.0).is_empty());
     }
 
     #[test]
@@ -420,21 +494,43 @@ mod tests {
     }
 
     #[test]
-    fn dot_matrix_matches_reference_order() {
+    fn best_camera_equals_dense_argmax() {
+        // Boxes on a 6 m lattice with sizes up to 8 m: many overlaps, rotations, exact copies.
+        let boxes: Vec<Box3d> = (0..60).map(|i| {
+            let f = i as f32;
+            bx((i % 8) as f32 * 6.0 - 20.0, (i / 8) as f32 * 5.0 - 15.0, 1.0 + (f * 0.7) % 7.0, 1.0 + (f * 1.3) % 3.0, f * 0.37)
+        }).collect();
+        let (a, b) = (&boxes[..40], &boxes[20..]);
+        let dense = iou::iou_bev_matrix(a, b);
+        assert!(dense.iter().filter(|&&v| v > 0.0).count() > 10, "the scene must have overlaps");
+        let bits = |v: Vec<(usize, f32)>| v.into_iter().map(|(j, x)| (j, x.to_bits())).collect::<Vec<_>>();
+        assert_eq!(bits(best_camera(a, b)), bits(row_argmax(&dense, b.len())));
+        // Unit squares touching at an edge or a corner (IoU 0), and a duplicated camera box (a tie).
+        let touch = [bx(0.0, 0.0, 1.0, 1.0, 0.0), bx(1.0, 0.0, 1.0, 1.0, 0.0), bx(1.0, 1.0, 1.0, 1.0, 0.0), bx(1.0, 1.0, 1.0, 1.0, 0.0)];
+        assert_eq!(bits(best_camera(&touch, &touch)), bits(row_argmax(&iou::iou_bev_matrix(&touch, &touch), 4)));
+        assert_eq!(best_camera(&touch, &touch)[3].0, 2);
+        assert!(best_camera(&touch, &[]).is_empty());
+    }
+
+    #[test]
+    fn most_similar_matches_reference_order() {
         let width = 37;
         let n = 11;
-        let features: Vec<f32> = (0..n * width).map(|i| ((i * 7919 % 113) as f32 - 56.0) / 17.0).collect();
-        let queries = [3, 0, 10, 4, 4];
-        let refs = [1, 2, 5, 6, 7, 8, 9];
-        let got = dot_matrix(&features, width, &queries, &refs, false);
-        // Threads split the query tiles only: the same bits.
-        assert_eq!(got, dot_matrix(&features, width, &queries, &refs, true));
-        for (qi, &q) in queries.iter().enumerate() {
-            for (ri, &r) in refs.iter().enumerate() {
-                let want = dot_lanes(&features[q * width..(q + 1) * width], &features[r * width..(r + 1) * width]);
-                assert_eq!(got[qi * refs.len() + ri].to_bits(), want.to_bits());
-            }
+        let mut features: Vec<f32> = (0..n * width).map(|i| ((i * 7919 % 113) as f32 - 56.0) / 17.0).collect();
+        // Rows 6 and 8 equal: a tie, the earlier reference must win.
+        let row6 = features[6 * width..7 * width].to_vec();
+        features[8 * width..9 * width].copy_from_slice(&row6);
+        let queries = [3, 0, 10, 4, 4, 6];
+        let refs = [1, 2, 5, 8, 6, 7, 9];
+        let got = most_similar_with(&features, width, &queries, &refs, false);
+        assert_eq!(got, most_similar_with(&features, width, &queries, &refs, true), "threads change nothing");
+        let row = |i: usize| &features[i * width..(i + 1) * width];
+        for (&q, &(t, v)) in queries.iter().zip(&got) {
+            let dots: Vec<f32> = refs.iter().map(|&r| dot_lanes(row(q), row(r))).collect();
+            let first = dots.iter().position(|&d| d == dots.iter().cloned().fold(f32::MIN, f32::max)).unwrap();
+            assert_eq!((t, v.to_bits()), (first, dots[first].to_bits()));
         }
+        assert_eq!(got[5].0, 3, "query 6 ties refs 8 (t = 3) and 6 (t = 4)");
         // The portable kernel gives the same bits as the detected one.
         let pw = width.div_ceil(LANES) * LANES;
         let q = pack(&features, width, &queries[..4], TILE_Q, pw);
@@ -486,6 +582,10 @@ mod tests {
             }
             if m.eip.is_empty() {
                 prop_assert!(m.c_hip.is_empty() && m.l_hip.is_empty());
+            }
+            if !cb.is_empty() {
+                let dense = row_argmax(&iou::iou_bev_matrix(&lb, &cb), cb.len());
+                prop_assert_eq!(best_camera(&lb, &cb), dense);
             }
             // Strategy (c) filters nothing: every unmatched instance gets a HIP.
             let none = run(&lb, &cb, &lf, &cf, 3, &ll, &cl, thr, S::None).unwrap();
