@@ -9,7 +9,8 @@
 
     python benchmarks/learn_check.py --out /tmp/learn_check [--overfit-steps 300] [--short-steps 400]
 
-Prints a table and writes ``learn_check.json`` (numbers and loss curves) to ``--out``.
+The devkit's mAP averages over all 10 classes, so a sample lacking a class cannot reach 1;
+the table also gives mAP* over the classes present. Prints a table and writes ``learn_check.json`` (numbers and loss curves) to ``--out``.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from dgfusion.engine.data import build_dataset
 from dgfusion.engine.distributed import DistContext
 from dgfusion.engine.evaluate import run_inference
 from dgfusion.engine.train import fit
-from dgfusion.evaluation.nuscenes import export_results, load_nusc, run_detection_eval, write_results
+from dgfusion.evaluation.nuscenes import export_results, load_nusc, make_detection_eval, write_results
 from dgfusion.models import build_detector
 
 NO_AUGMENT = {
@@ -55,9 +56,12 @@ def train_and_eval(
     eval_ds = build_dataset(cfg, data_root, eval_records, split=eval_set, training=False)
     dets, metas = run_inference(model, eval_ds, ctx.device, progress=False)
     path = write_results(export_results(dets, metas), work / "results_nusc.json")
-    summary = run_detection_eval(
+    evaluator = make_detection_eval(
         load_nusc(data_root), path, eval_set, work / "eval", sample_tokens=[m["token"] for m in metas]
     )
+    summary = evaluator.evaluate()[0].serialize()
+    # the devkit averages over all 10 classes; a class without GT in these samples scores AP 0
+    present = sorted({b.detection_name for b in evaluator.gt_boxes.all})
     losses = result.losses
     k = max(1, len(losses) // 10)
     return {
@@ -67,6 +71,8 @@ def train_and_eval(
         "loss_last": float(np.mean(losses[-k:])),
         "loss_curve": [float(np.mean(losses[i : i + k])) for i in range(0, len(losses), k)],
         "mAP": summary["mean_ap"],
+        "mAP_present": float(np.mean([summary["mean_dist_aps"][c] for c in present])),
+        "classes_present": present,
         "NDS": summary["nd_score"],
         "class_AP": summary["mean_dist_aps"],
         "num_eval_samples": len(metas),
@@ -76,7 +82,11 @@ def train_and_eval(
 def overfit(out: Path, steps: int) -> dict:
     root = make_dataset(out / "data_overfit", scenes=2, samples_per_scene=2, seed=1, overwrite=True)
     records = create_infos(root, "v1.0-mini", "train")
-    sample = max(records, key=lambda r: int(np.sum(r["valid_flag"] & (r["gt_labels"] >= 0))))
+    def richness(r):  # most classes, then most boxes, among the evaluable (labelled, with points) GT
+        valid = r["valid_flag"] & (r["gt_labels"] >= 0)
+        return len(set(r["gt_labels"][valid].tolist())), int(valid.sum())
+
+    sample = max(records, key=richness)
     repeat = 25  # one "epoch" = 25 steps on the same sample, so checkpoints stay few
     cfg = merge(
         get_config("bevfusion_small"),
@@ -118,14 +128,15 @@ def main() -> None:
     if "short" not in args.skip:
         report["short"] = short_run(args.out, args.short_steps)
     (args.out / "learn_check.json").write_text(json.dumps(report, indent=2))
-    print(f"\n{'run':<10}{'steps':>7}{'train s':>9}{'loss first':>12}{'loss last':>11}{'ratio':>7}{'mAP':>8}{'NDS':>8}{'eval n':>8}")
+    print(f"\n{'run':<10}{'steps':>7}{'train s':>9}{'loss first':>12}{'loss last':>11}{'ratio':>7}{'mAP':>8}{'mAP*':>8}{'NDS':>8}{'eval n':>8}")
     for name, r in report.items():
         print(
             f"{name:<10}{r['steps']:>7}{r['train_s']:>9.0f}{r['loss_first']:>12.3f}{r['loss_last']:>11.3f}"
-            f"{r['loss_last'] / r['loss_first']:>7.2f}{r['mAP']:>8.3f}{r['NDS']:>8.3f}{r['num_eval_samples']:>8}"
+            f"{r['loss_last'] / r['loss_first']:>7.2f}{r['mAP']:>8.3f}{r['mAP_present']:>8.3f}{r['NDS']:>8.3f}{r['num_eval_samples']:>8}"
         )
         print("  loss curve: " + " ".join(f"{v:.2f}" for v in r["loss_curve"]))
-        print("  class AP: " + ", ".join(f"{k} {v:.2f}" for k, v in r["class_AP"].items() if v > 0))
+        print("  class AP: " + ", ".join(f"{k} {v:.2f}" for k, v in r["class_AP"].items()))
+    print("mAP* = mean AP over the classes that have ground truth in the evaluated samples")
 
 
 if __name__ == "__main__":

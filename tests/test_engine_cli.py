@@ -193,3 +193,18 @@ def test_torchrun_two_processes_on_cpu(data_root, tmp_path):
     ckpt = torch.load(work / "latest.pth", weights_only=True)
     assert ckpt["world_size"] == 2 and len(ckpt["rng"]) == 2 and ckpt["step"] == 2
     assert sorted(p.name for p in work.glob("*.pth")) == ["latest.pth", "step_2.pth"]
+
+
+@pytest.mark.slow
+def test_resume_is_exact_for_the_real_detector(trained, data_root, tmp_path):
+    """bevfusion_small (augmentation, CBGS, random sweeps): 1 step + --resume + 1 step == the 2 straight steps of
+    ``trained``, bit for bit."""
+    args = ["train", "bevfusion_small", "--data-root", str(data_root), "--work-dir", str(tmp_path),
+            "--max-steps", "2", "--epochs", "1", "--batch-size", "1", *COMMON]  # fmt: skip
+    assert cli.main([*args, "--stop-at-step", "1"]) == 0
+    assert cli.main([*args, "--resume"]) == 0
+    a = torch.load(trained / "step_2.pth", weights_only=True)
+    b = torch.load(tmp_path / "latest.pth", weights_only=True)
+    assert a["step"] == b["step"] == 2
+    assert [k for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])] == []
+    assert torch.equal(a["optimizer"]["state"][0]["exp_avg"], b["optimizer"]["state"][0]["exp_avg"])

@@ -154,3 +154,27 @@ def test_lr_schedule_warmup_then_cosine():
         sched.step()
     assert opt.param_groups[0]["lr"] == pytest.approx(1e-3 * 0.6)
     assert math.isclose(lr_factor(3, 3, cfg), 0.01)  # warm-up capped by a short run
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("dtype", ["float16", "bfloat16"])
+def test_amp_on_cuda_trains_and_resumes(tmp_path, dtype):
+    from dgfusion.engine.distributed import init_distributed
+
+    ctx = init_distributed("cuda")
+    cfg = toy_config(amp=True, amp_dtype=dtype)
+    runs = []
+    for work, stops in ((tmp_path / "a", (None,)), (tmp_path / "b", (3, None))):
+        for i, stop in enumerate(stops):
+            torch.manual_seed(0)
+            model = ToyDetector()
+            result = fit(model, ToyDataset(8), cfg, work, ctx=ctx, resume=i > 0, stop_at_step=stop, progress=False)
+        runs.append((model, result))
+    (a, ra), (b, rb) = runs
+    assert ra.step == rb.step == 8 and all(math.isfinite(v) for v in ra.losses)
+    scaler = ckpt_io.load_checkpoint(tmp_path / "a" / "latest.pth")["scaler"]
+    assert bool(scaler) == (dtype == "float16")  # a GradScaler only for float16
+    # CUDA kernels may reduce in a different order between runs: close, not bit-equal
+    sa, sb = a.state_dict(), b.state_dict()
+    assert all(torch.allclose(sa[k].float(), sb[k].float(), atol=1e-4) for k in sa)

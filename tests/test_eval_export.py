@@ -109,3 +109,16 @@ def test_nan_velocity_exports_as_zero():
     boxes = np.array([[0, 0, 0, 1, 1, 1, 0, np.nan, np.nan]])
     _, _, v = lidar_boxes_to_global(boxes, np.eye(4), np.eye(4))
     assert v.tolist() == [[0.0, 0.0]]
+
+
+def test_split_names_accept_ours_and_the_devkits(tmp_path):
+    import json
+
+    from dgfusion.engine.evaluate import split_names
+
+    assert split_names(tmp_path, "val", "v1.0-mini") == ("val", "mini_val")
+    assert split_names(tmp_path, "val", "v1.0-trainval") == ("val", "val")
+    assert split_names(tmp_path, "mini_val", "v1.0-mini") == ("mini_val", "mini_val")
+    (tmp_path / "splits.json").write_text(json.dumps({"train": [], "val": [], "train_split": "mini_train", "val_split": "mini_val"}))
+    assert split_names(tmp_path, "mini_val", "v1.0-mini") == ("val", "mini_val")
+    assert split_names(tmp_path, "train", "v1.0-mini") == ("train", "mini_train")

@@ -65,6 +65,23 @@ def devkit_split(eval_set: str, version: str) -> str:
     return eval_set
 
 
+def split_names(data_root: str | Path, eval_set: str, version: str) -> tuple[str, str]:
+    """``eval_set`` -> (our info split, the devkit's split name).
+
+    The synthetic generator's ``splits.json`` names both (``"val"`` and
+    ``"val_split": "mini_val"``), so either spelling works; otherwise ``val``/``train``
+    of a ``*-mini`` version are the devkit's ``mini_val``/``mini_train``.
+    """
+    split_file = Path(data_root) / "splits.json"
+    if split_file.is_file():
+        table = json.loads(split_file.read_text())
+        for ours in ("train", "val"):
+            devkit = table.get(f"{ours}_split")
+            if eval_set in (ours, devkit):
+                return ours, devkit or devkit_split(ours, version)
+    return eval_set, devkit_split(eval_set, version)
+
+
 def load_detector(cfg: DetectorConfig, checkpoint: str | Path) -> nn.Module:
     """The detector of ``cfg`` with the weights of ``checkpoint`` (checked against the model)."""
     from dgfusion.engine.checkpoint import load_model_weights
@@ -100,15 +117,16 @@ def evaluate(
     checkpoint = Path(checkpoint)
     out = Path(out_dir) if out_dir is not None else checkpoint.parent / f"eval_{checkpoint.stem}"
     model = load_detector(cfg, checkpoint)
-    dataset = build_dataset(cfg, data_root, infos, split=eval_set, training=False, work_dir=out)
+    version = find_version(data_root)
+    info_split, devkit_set = split_names(data_root, eval_set, version)
+    dataset = build_dataset(cfg, data_root, infos, split=info_split, training=False, work_dir=out)
     dev = resolve_device(device)
     detections, metas = run_inference(
         model, dataset, dev, batch_size=batch_size, workers=workers, amp=cfg.train.amp, progress=progress
     )
     results_path = write_results(export_results(detections, metas), out / "results_nusc.json")
-    version = find_version(data_root)
     summary = run_detection_eval(
-        load_nusc(data_root, version), results_path, devkit_split(eval_set, version), out,
+        load_nusc(data_root, version), results_path, devkit_set, out,
         sample_tokens=[m["token"] for m in metas],
     )
     report = {"checkpoint": str(checkpoint), "config_name": cfg.name, "eval_set": eval_set, "num_samples": len(metas), **summary}

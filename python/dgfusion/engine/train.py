@@ -488,8 +488,10 @@ def run(args: argparse.Namespace) -> int:
 
 def run_cleanly(command: str, body: Callable[[], int]) -> int:
     """Runs a command body; a user error (bad config, missing file, non-finite loss) is one line and exit 2."""
+    import yaml
+
     try:
         return body()
-    except (ValueError, FileNotFoundError, FloatingPointError) as exc:
+    except (ValueError, FileNotFoundError, FloatingPointError, yaml.YAMLError) as exc:
         print(f"dgfusion {command}: error: {exc}", file=sys.stderr)
         return 2
