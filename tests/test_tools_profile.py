@@ -5,9 +5,22 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from dgfusion.config import merge
 from dgfusion.configs import get_config
 from dgfusion.structures import Sample
 from dgfusion.tools.profile import TOP_STAGES, StageTimer, profile_model, profile_pair, to_markdown
+
+
+def _tiny_config():
+    """``dgfusion_small`` on a 32 x 32 m grid with 32 x 88 images, to keep the test short."""
+    r = 12.8
+    return merge(get_config("dgfusion_small"), {
+        "voxel": {"point_cloud_range": [-r, -r, -5.0, r, r, 3.0]},
+        "camera": {"xbound": [-r, r, 0.8], "ybound": [-r, r, 0.8], "depth_bins": [1.0, 20.0, 1.0]},
+        "data": {"image_size": [32, 88]},
+        "head": {"num_proposals": 16},
+        "dgfusion": {"gamma": 0.0},  # untrained weights: let every proposal through so IFG..IGPE all work
+    })
 
 
 def _sample(cfg, seed: int = 0) -> Sample:
@@ -15,8 +28,8 @@ def _sample(cfg, seed: int = 0) -> Sample:
     from dgfusion.ops import voxelize
 
     gen = torch.Generator().manual_seed(seed)
-    span = torch.tensor([90.0, 90.0, 5.0, 1.0, 0.0])
-    points = torch.rand(6000, 5, generator=gen) * span - torch.tensor([45.0, 45.0, 3.0, 0.0, 0.0])
+    span = torch.tensor([30.0, 30.0, 5.0, 1.0, 0.0])
+    points = torch.rand(3000, 5, generator=gen) * span - torch.tensor([15.0, 15.0, 3.0, 0.0, 0.0])
     v = cfg.voxel
     voxels, coords, num = voxelize(points, v.voxel_size, v.point_cloud_range, v.max_points_per_voxel, v.max_voxels_eval)
     h, w = cfg.data.image_size
@@ -33,8 +46,7 @@ def _sample(cfg, seed: int = 0) -> Sample:
 
 def test_pair_profile_has_every_component():
     torch.manual_seed(0)
-    cfg = get_config("dgfusion_small")
-    cfg.dgfusion.gamma = 0.0  # untrained weights: let every proposal through so IFG..IGPE all work
+    cfg = _tiny_config()
     result = profile_pair(cfg, [_sample(cfg)], repeats=2, warmup=1, data_repeats=1)
     dg, base = result["models"]["dgfusion"], result["models"]["baseline"]
     expected_base = {"lidar_encoder", "camera_encoder", "fuser", "bev_backbone", "head", "decode", "enhance_rest"}
@@ -48,7 +60,7 @@ def test_pair_profile_has_every_component():
     # The stages are disjoint parts of the forward: they cannot sum to more than it.
     assert sum(dg["stages_ms"][k] for k in TOP_STAGES) <= dg["total_ms"] * 1.05
     assert result["ratio"] == dg["total_ms"] / base["total_ms"] > 0
-    assert result["data"]["voxelisation_ms"] > 0 and result["data"]["num_points"] == 6000
+    assert result["data"]["voxelisation_ms"] > 0 and result["data"]["num_points"] == 3000
     text = to_markdown(result)
     assert "Instance Match Modules - DIPM" in text and "DGFusion / baseline" in text
 

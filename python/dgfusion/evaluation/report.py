@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 from typing import Mapping, Sequence
 
+from dgfusion.evaluation.breakdown import MASK_WORDS
 from dgfusion.evaluation.compare import compare_metrics, flatten_metrics, format_table
 
 TP_COLUMNS = (("trans_err", "mATE"), ("scale_err", "mASE"), ("orient_err", "mAOE"), ("vel_err", "mAVE"), ("attr_err", "mAAE"))
@@ -43,6 +44,37 @@ def comparison_table(run_a: Mapping, run_b: Mapping, name_a: str, name_b: str) -
     return format_table(rows, name_a, name_b)
 
 
+def breakdown_comparison(run_a: Mapping, run_b: Mapping, name_a: str, name_b: str) -> str:
+    """The paper's robustness table for two breakdowns: mAP and NDS per subset (in %), with ``+`` = B - A."""
+    rows_b = {row["name"]: row for row in run_b["subsets"]}
+    head = f"| Subset | Masked | {name_a} mAP | {name_b} mAP | + | {name_a} NDS | {name_b} NDS | + |"
+    lines = [head, "|" + "---|" * 8]
+    for ra in run_a["subsets"]:
+        rb = rows_b.get(ra["name"])
+        if rb is None:
+            continue
+        cells = [ra["name"], MASK_WORDS[ra["mask"]]]
+        for key in ("mAP", "NDS"):
+            cells += [_pct(ra[key]), _pct(rb[key]), _signed_pct(rb[key] - ra[key])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def recall_comparison(run_a: Mapping, run_b: Mapping, name_a: str, name_b: str, subsets: Sequence[str] | None = None) -> str:
+    """Recall at each IoU threshold (in %) of two breakdowns, for ``subsets`` (default: every GT-masked row and "all")."""
+    rows_b = {row["name"]: row for row in run_b["subsets"]}
+    wanted = [r for r in run_a["subsets"] if (r["name"] in subsets if subsets else r["mask"] in ("none", "gt"))]
+    lines = [f"| Subset | IoU > | {name_a} | {name_b} | + |", "|---|---|---|---|---|"]
+    for ra in wanted:
+        rb = rows_b.get(ra["name"])
+        if rb is None:
+            continue
+        for t, va in ra["recall"]["recall"].items():
+            vb = rb["recall"]["recall"][t]
+            lines.append(f"| {ra['name']} ({ra['num_gt']} GT) | {t} | {_pct(va)} | {_pct(vb)} | {_signed_pct(vb - va)} |")
+    return "\n".join(lines)
+
+
 def image(path: str | Path, relative_to: str | Path, caption: str = "") -> str:
     """A markdown image link, relative to the report's folder."""
     rel = os.path.relpath(Path(path), Path(relative_to))
@@ -61,6 +93,10 @@ def render(title: str, sections: Sequence[tuple[str, str]], intro: str = "") -> 
 
 def _pct(value) -> str:
     return "-" if value is None or math.isnan(float(value)) else f"{100.0 * float(value):.1f}"
+
+
+def _signed_pct(value) -> str:
+    return "-" if value is None or math.isnan(float(value)) else f"{100.0 * float(value):+.1f}"
 
 
 def _num(value) -> str:

@@ -107,7 +107,7 @@ def draw_bev(
     fig, ax = plt.subplots(figsize=(8, 8))
     inside = (pts[:, 0] >= x_min) & (pts[:, 0] < x_max) & (pts[:, 1] >= y_min) & (pts[:, 1] < y_max)
     pts = pts[inside]
-    ax.scatter(pts[:, 0], pts[:, 1], s=0.3, c=pts[:, 2], cmap="viridis", linewidths=0, alpha=0.6)
+    ax.scatter(pts[:, 0], pts[:, 1], s=0.6, c=pts[:, 2], cmap="viridis", linewidths=0, alpha=0.8)
     present: set[int] = set()
     for boxes, labels in ((gt_boxes, gt_labels),):
         for corners, label in zip(box_corners_bev(_boxes(boxes)), _labels(labels, boxes)):
@@ -329,16 +329,26 @@ def visualize_sample(
     score_threshold: float = 0.3,
     device: str = "cpu",
     prefix: str = "",
+    kinds: Sequence[str] = ("bev", "cameras", "pairs"),
+    gamma: float | None = None,
 ) -> list[Path]:
     """Runs the detector of ``config`` on sample ``index`` of ``split`` and draws it.
 
-    Writes ``{prefix}bev.png``, ``{prefix}cameras.png`` and, for DGFusion,
-    ``{prefix}pairs.png`` into ``out_dir``; returns their paths.
+    Writes those of ``{prefix}bev.png``, ``{prefix}cameras.png`` and (DGFusion)
+    ``{prefix}pairs.png`` named in ``kinds`` into ``out_dir``; returns their paths.
+    ``gamma`` overrides DGFusion's proposal score threshold (to see the matching
+    of a model whose proposals are not yet confident).
     """
+    import copy
+
     from dgfusion.config import DetectorConfig, load_config
     from dgfusion.engine.data import build_dataset
 
-    cfg = config if isinstance(config, DetectorConfig) else load_config(config)
+    cfg = copy.deepcopy(config) if isinstance(config, DetectorConfig) else load_config(config)
+    if gamma is not None:
+        if cfg.dgfusion is None:
+            raise ValueError(f"visualize: gamma given but config {cfg.name!r} is not DGFusion")
+        cfg.dgfusion.gamma = float(gamma)
     dataset = build_dataset(cfg, data_root, infos, split=split, training=False)
     if not 0 <= index < len(dataset):
         raise ValueError(f"visualize: --index {index} out of range (split {split!r} has {len(dataset)} samples)")
@@ -350,14 +360,15 @@ def visualize_sample(
     extent = tuple(cfg.voxel.point_cloud_range[i] for i in (0, 1, 3, 4))
     gt = (sample.gt_boxes, sample.gt_labels)
     pred = (detections.boxes, detections.scores, detections.labels)
-    written = [
-        draw_bev(out_dir / f"{prefix}bev.png", sample.points, *gt, *pred, extent=extent,
-                 score_threshold=score_threshold, title=f"{cfg.name}, sample {token}"),
-        draw_cameras(out_dir / f"{prefix}cameras.png", sample.images, sample.lidar2image, sample.img_aug_matrix,
-                     *gt, *pred, score_threshold=score_threshold),
-    ]
+    written = []
+    if "bev" in kinds:
+        written.append(draw_bev(out_dir / f"{prefix}bev.png", sample.points, *gt, *pred, extent=extent,
+                                score_threshold=score_threshold, title=f"{cfg.name}, sample {token}"))
+    if "cameras" in kinds:
+        written.append(draw_cameras(out_dir / f"{prefix}cameras.png", sample.images, sample.lidar2image,
+                                    sample.img_aug_matrix, *gt, *pred, score_threshold=score_threshold))
     matches = getattr(model, "last_matches", None)
-    if matches:
+    if matches and "pairs" in kinds:
         grid = _grid_of(cfg, bev_maps)
         written.append(draw_pairs(out_dir / f"{prefix}pairs.png", matches[0], grid, *bev_maps))
     return written

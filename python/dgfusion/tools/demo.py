@@ -1,0 +1,295 @@
+"""``dgfusion demo [--out DIR]``: the end-to-end demo, from data to a report.
+
+1. make a small synthetic nuScenes-format dataset (both kinds of hard instance);
+2-3. train ``bevfusion_small`` and ``dgfusion_small`` briefly on it (same steps, same data);
+4. evaluate both on its val split with the devkit, the hard-instance breakdown and recall;
+5. profile both (per-component latency, the trained weights, the same sample);
+6. draw pictures (BEV, cameras, instance pairs, training curves);
+7. write ``DIR/report.md`` with the tables and the pictures.
+
+The defaults are sized to finish in well under 10 minutes on 2 CPU cores; the
+model numbers after so few steps show the pipeline working, not the paper's
+accuracy. Each stage prints a ``[k/7]`` line with the elapsed time, training and
+inference show progress bars.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+MODELS = ("bevfusion_small", "dgfusion_small")
+LABELS = {"bevfusion_small": "BEVFusion", "dgfusion_small": "DGFusion"}
+STAGES = 7
+
+
+@dataclass
+class DemoSettings:
+    """What the demo does; the defaults fit the 10-minute budget on 2 CPU cores."""
+
+    scenes: int = 3
+    samples_per_scene: int = 4
+    steps: int = 30
+    batch_size: int = 1
+    lr: float = 1.0e-3
+    warmup_steps: int = 5
+    profile_repeats: int = 3
+    profile_warmup: int = 1
+    seed: int = 0
+    device: str = "cpu"
+    progress: bool = True
+
+    @classmethod
+    def quick(cls) -> "DemoSettings":
+        """The smallest run that still goes through every stage (for tests)."""
+        return cls(scenes=2, samples_per_scene=2, steps=2, warmup_steps=1, profile_repeats=1, profile_warmup=0)
+
+
+class _Progress:
+    """``[k/7] stage ... (elapsed)`` lines on stdout."""
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.stage = 0
+        self.timings: dict[str, float] = {}
+        self._last = self.start
+
+    def begin(self, text: str) -> None:
+        self.stage += 1
+        self._text = text
+        print(f"[{self.stage}/{STAGES}] {text} (at {self.elapsed():.0f} s)", flush=True)
+        self._last = time.perf_counter()
+
+    def end(self) -> None:
+        self.timings[self._text] = time.perf_counter() - self._last
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start
+
+
+def run_demo(out: str | Path, settings: DemoSettings | None = None) -> Path:
+    """Runs the whole demo into ``out``; returns the path of ``report.md``."""
+    from dgfusion.configs import get_config
+    from dgfusion.data.infos import create_infos
+    from dgfusion.data.synthetic import make_dataset
+    from dgfusion.evaluation.nuscenes import find_version
+
+    s = settings or DemoSettings()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    progress = _Progress()
+    torch.manual_seed(s.seed)
+    configs = {name: _demo_config(get_config(name), s) for name in MODELS}
+    image_size = configs[MODELS[0]].data.image_size
+
+    progress.begin(f"synthetic dataset: {s.scenes} scenes x {s.samples_per_scene} samples")
+    data_root = out / "data"
+    if data_root.exists():
+        shutil.rmtree(data_root)
+    make_dataset(data_root, scenes=s.scenes, samples_per_scene=s.samples_per_scene, seed=s.seed,
+                 image_size=_camera_size(image_size), progress=s.progress)
+    version = find_version(data_root)
+    infos = {split: create_infos(data_root, version, split, out_path=data_root / f"dgfusion_infos_{split}.pkl")
+             for split in ("train", "val")}
+    progress.end()
+
+    trained = {}
+    for name, cfg in configs.items():
+        progress.begin(f"train {name}: {s.steps} steps, batch {s.batch_size}")
+        trained[name] = _train(cfg, data_root, out / "work" / name, s)
+        progress.end()
+
+    progress.begin(f"evaluate both on val ({len(infos['val'])} samples): devkit, breakdown, recall")
+    evals = {name: _evaluate(configs[name], trained[name], data_root, version, out / "eval" / name, s) for name in MODELS}
+    progress.end()
+
+    progress.begin("profile both (trained weights, same sample)")
+    profile = _profile(configs, trained, data_root, s)
+    from dgfusion.tools.profile import write_profile
+
+    write_profile(profile, out / "profile")
+    progress.end()
+
+    progress.begin("pictures")
+    pictures = _pictures(configs, trained, data_root, out / "pictures", s, profile)
+    progress.end()
+
+    progress.begin("report")
+    report = _write_report(out, s, infos, trained, evals, profile, pictures, progress)
+    progress.end()
+    print(f"demo finished in {progress.elapsed():.0f} s; report: {report}", flush=True)
+    return report
+
+
+def _demo_config(cfg, s: DemoSettings):
+    """The named config with the demo's short schedule (a higher lr and a short warm-up for few steps)."""
+    from dgfusion.config import merge
+
+    return merge(cfg, {"train": {
+        "max_steps": s.steps, "batch_size": s.batch_size, "lr": s.lr, "warmup_steps": s.warmup_steps,
+        "seed": s.seed, "log_interval": max(1, min(5, s.steps // 4)),
+    }, "data": {"num_workers": 0}})
+
+
+def _camera_size(model_size) -> tuple[int, int]:
+    """The synthetic cameras' size: the model's input height scaled by 1.5 (resized, then cropped)."""
+    h, w = model_size
+    return (int(round(h * 1.5)), int(w))
+
+
+def _train(cfg, data_root: Path, work_dir: Path, s: DemoSettings) -> dict:
+    from dgfusion.engine.train import train
+
+    if work_dir.exists():
+        shutil.rmtree(work_dir)
+    start = time.perf_counter()
+    # epochs only bounds the run: train.max_steps (the demo's steps) ends it and sets the schedule.
+    result = train(cfg, data_root, work_dir, epochs=10_000, progress=s.progress, device=s.device)
+    return {
+        "work_dir": work_dir,
+        "checkpoint": result.checkpoint,
+        "steps": result.step,
+        "first_loss": result.losses[0] if result.losses else float("nan"),
+        "last_loss": result.losses[-1] if result.losses else float("nan"),
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def _evaluate(cfg, trained: dict, data_root: Path, version: str, out: Path, s: DemoSettings) -> dict:
+    from dgfusion.engine.evaluate import devkit_split, evaluate
+    from dgfusion.evaluation.breakdown import evaluate_breakdown
+    from dgfusion.evaluation.nuscenes import load_nusc
+
+    summary = evaluate(cfg, trained["checkpoint"], data_root, out_dir=out, eval_set="val", device=s.device,
+                       progress=s.progress)
+    tokens = [r["token"] for r in _load_infos(data_root / "dgfusion_infos_val.pkl")]
+    breakdown = evaluate_breakdown(load_nusc(data_root, version), out / "results_nusc.json",
+                                   devkit_split("val", version), out, sample_tokens=tokens)
+    return {"summary": summary, "breakdown": breakdown, "dir": out}
+
+
+def _load_infos(path: Path) -> list[dict]:
+    from dgfusion.data.infos import load_infos
+
+    return load_infos(path)
+
+
+def _profile(configs: dict, trained: dict, data_root: Path, s: DemoSettings) -> dict:
+    from dgfusion.engine.data import build_dataset
+    from dgfusion.engine.evaluate import load_detector
+    from dgfusion.tools.profile import profile_pair
+
+    dg_cfg = configs["dgfusion_small"]
+    models = {
+        "dgfusion": load_detector(dg_cfg, trained["dgfusion_small"]["checkpoint"]),
+        "baseline": load_detector(configs["bevfusion_small"], trained["bevfusion_small"]["checkpoint"]),
+    }
+    dataset = build_dataset(dg_cfg, data_root, None, split="val", training=False)
+    return profile_pair(dg_cfg, dataset, models=models, device=s.device, repeats=s.profile_repeats, warmup=s.profile_warmup,
+                        data_repeats=max(1, s.profile_repeats))
+
+
+def _pictures(configs: dict, trained: dict, data_root: Path, out: Path, s: DemoSettings, profile: dict) -> dict[str, Path]:
+    from dgfusion.tools.visualize import draw_curves, visualize_sample
+
+    pictures = {"curves": draw_curves(out / "curves.png", {LABELS[n]: trained[n]["work_dir"] for n in MODELS},
+                                      title=f"training, {s.steps} steps")}
+    for name in MODELS:
+        for path in visualize_sample(configs[name], trained[name]["checkpoint"], data_root, out,
+                                     split="val", index=0, score_threshold=0.1, device=s.device, prefix=f"{name}_"):
+            pictures[path.stem] = path
+    counts = profile["models"]["dgfusion"].get("counts", {})
+    if not counts.get("LiDAR instances") or not counts.get("camera instances"):
+        # After a short training no proposal reaches gamma: show the matching of the same weights with gamma 0.
+        for path in visualize_sample(configs["dgfusion_small"], trained["dgfusion_small"]["checkpoint"], data_root, out,
+                                     split="val", index=0, device=s.device, prefix="dgfusion_small_gamma0_",
+                                     kinds=("pairs",), gamma=0.0):
+            pictures["dgfusion_small_pairs (gamma 0 for the picture only)"] = path
+    return pictures
+
+
+def _write_report(out: Path, s: DemoSettings, infos: dict, trained: dict, evals: dict, profile: dict,
+                  pictures: dict[str, Path], progress: _Progress) -> Path:
+    from dgfusion.evaluation import report as rep
+    from dgfusion.evaluation.breakdown import to_markdown as breakdown_md
+    from dgfusion.tools.profile import to_markdown as profile_md
+
+    a, b = MODELS
+    la, lb = LABELS[a], LABELS[b]
+    summaries = {LABELS[n]: evals[n]["summary"] for n in MODELS}
+    train_rows = ["| Model | steps | first loss | last loss | time [s] |", "|---|---|---|---|---|"]
+    for n in MODELS:
+        t = trained[n]
+        train_rows.append(f"| {LABELS[n]} | {t['steps']} | {t['first_loss']:.3f} | {t['last_loss']:.3f} | {t['seconds']:.0f} |")
+    timing = "\n".join(f"- {stage}: {sec:.0f} s" for stage, sec in progress.timings.items())
+    sections = [
+        ("Set-up", (
+            f"Synthetic nuScenes-format data: {s.scenes} scenes x {s.samples_per_scene} keyframes "
+            f"({len(infos['train'])} train, {len(infos['val'])} val samples) with LiDAR-hard and camera-hard "
+            f"instances, in `data/`. Both models trained {s.steps} steps (batch {s.batch_size}, AdamW lr "
+            f"{s.lr:g}, warm-up {s.warmup_steps} steps) from the same seed on the same samples; after so few "
+            "steps the numbers show the pipeline working, not the paper's accuracy.\n\n" + "\n".join(train_rows)
+        )),
+        ("Training curves", rep.image(pictures["curves"], out, "training curves")),
+        ("nuScenes metrics (devkit, val)", rep.metrics_table(summaries) + "\n\n" + rep.per_class_table(summaries)),
+        (f"{lb} vs {la}: hard-instance breakdown (+ = {lb} - {la})",
+         rep.breakdown_comparison(evals[a]["breakdown"], evals[b]["breakdown"], la, lb)
+         + "\n\n" + evals[a]["breakdown"]["masking_note"]),
+        (f"{lb} vs {la}: recall at 3D IoU (class-agnostic, OpenPCDet's rule)",
+         rep.recall_comparison(evals[a]["breakdown"], evals[b]["breakdown"], la, lb)),
+        (f"Hard-instance breakdown: {la}", breakdown_md(evals[a]["breakdown"])),
+        (f"Hard-instance breakdown: {lb}", breakdown_md(evals[b]["breakdown"])),
+        ("Latency per component", profile_md(profile)),
+        ("Pictures (val sample 0, predictions with score >= 0.1)", "\n\n".join(
+            rep.image(path, out, key) for key, path in pictures.items() if key != "curves")),
+        ("Files", (
+            "- `eval/<model>/`: results JSON, devkit metrics, `breakdown.json` / `breakdown.md`\n"
+            "- `profile/profile.json`, `profile/profile.md`\n- `work/<model>/`: checkpoints, `log.jsonl`, TensorBoard\n"
+            f"- compare the runs again: `dgfusion compare {out}/eval/{a} {out}/eval/{b}`\n\nStage times:\n\n{timing}"
+        )),
+    ]
+    text = rep.render("dgfusion demo report", sections)
+    path = out / "report.md"
+    path.write_text(text)
+    (out / "report.json").write_text(json.dumps({
+        "settings": s.__dict__,
+        "training": {n: {k: (str(v) if isinstance(v, Path) else v) for k, v in t.items()} for n, t in trained.items()},
+        "metrics": {LABELS[n]: evals[n]["summary"] for n in MODELS},
+        "profile_ratio": profile["ratio"],
+        "stage_seconds": progress.timings,
+    }, indent=2, default=str))
+    return path
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    d = DemoSettings()
+    parser.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
+    parser.add_argument("--steps", type=int, default=d.steps, help=f"training steps per model (default {d.steps})")
+    parser.add_argument("--scenes", type=int, default=d.scenes, help=f"synthetic scenes (default {d.scenes})")
+    parser.add_argument("--samples-per-scene", type=int, default=d.samples_per_scene,
+                        help=f"keyframes per scene (default {d.samples_per_scene})")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device for training and inference (default cpu)")
+    parser.add_argument("--quick", action="store_true", help="the smallest run through every stage (seconds, not minutes)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines stay)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dgfusion.engine.train import run_cleanly
+
+    def go() -> int:
+        s = DemoSettings.quick() if args.quick else DemoSettings(
+            scenes=args.scenes, samples_per_scene=args.samples_per_scene, steps=args.steps)
+        s.progress = not args.no_progress
+        s.device = args.device
+        if s.steps < 1 or s.scenes < 2 or s.samples_per_scene < 1:
+            raise ValueError("demo: --steps and --samples-per-scene must be >= 1 and --scenes >= 2 (one is the val scene)")
+        run_demo(args.out, s)
+        return 0
+
+    return run_cleanly("demo", go)

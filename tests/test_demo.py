@@ -1,0 +1,40 @@
+"""The demo end to end with the quick settings: data, both trainings, evaluation, profile, pictures, report."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import pytest
+
+from dgfusion.cli import main
+
+
+@pytest.mark.slow
+def test_quick_demo_writes_the_report(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--quick", "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert re.findall(r"^\[(\d)/7\]", printed, flags=re.M) == [str(k) for k in range(1, 8)]
+    report = (out / "report.md").read_text()
+    for heading in ("nuScenes metrics", "hard-instance breakdown", "recall at 3D IoU", "Latency per component"):
+        assert heading in report
+    # Every picture the report links exists and is a PNG.
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
+    assert {"pictures/curves.png", "pictures/dgfusion_small_bev.png", "pictures/bevfusion_small_cameras.png"} <= set(links)
+    for link in links:
+        assert (out / link).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", link
+    # Both evaluations went through the devkit and the breakdown, with the synthetic hardness rows.
+    for name in ("bevfusion_small", "dgfusion_small"):
+        breakdown = json.loads((out / "eval" / name / "breakdown.json").read_text())
+        names = [row["name"] for row in breakdown["subsets"]]
+        assert names[0] == "all" and "hardness lidar_hard" in names
+        assert breakdown["subsets"][0]["num_gt"] > 0
+        assert (out / "eval" / name / "metrics_summary.json").is_file()
+        steps = [json.loads(line) for line in (out / "work" / name / "log.jsonl").read_text().splitlines()]
+        assert max(r["step"] for r in steps if r.get("kind") == "step") == 2
+    profile = json.loads((out / "profile" / "profile.json").read_text())
+    assert profile["ratio"] > 0 and profile["models"]["dgfusion"]["stages_ms"]["ifg"] > 0
+    # The runs compare with the command the report suggests.
+    assert main(["compare", str(out / "eval" / "bevfusion_small"), str(out / "eval" / "dgfusion_small")]) == 0
+    assert "| mAP |" in capsys.readouterr().out
