@@ -17,6 +17,7 @@ from nuscenes.nuscenes import NuScenes  # noqa: E402
 from nuscenes.utils import splits as nus_splits  # noqa: E402
 from nuscenes.utils.geometry_utils import points_in_box, view_points  # noqa: E402
 from PIL import Image  # noqa: E402
+from pyquaternion import Quaternion  # noqa: E402
 
 from dgfusion import cli  # noqa: E402
 from dgfusion.data import synthetic  # noqa: E402
@@ -151,6 +152,46 @@ def test_num_lidar_pts_counts_points_inside_boxes_in_sensor_frame(nusc, dataroot
             assert int(points_in_box(box, points[:, :3].T).sum()) == ann["num_lidar_pts"]
             checked += 1
     assert checked > 50
+
+
+def _global_points(nusc, dataroot, sd_token) -> np.ndarray:
+    """A scan's ``(N, 3)`` points in the global frame, through its calibration and ego pose."""
+    sd = nusc.get("sample_data", sd_token)
+    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    ego = nusc.get("ego_pose", sd["ego_pose_token"])
+    pts = np.fromfile(dataroot / sd["filename"], dtype=np.float32).reshape(-1, 5)[:, :3].astype(np.float64)
+    pts = pts @ Quaternion(cs["rotation"]).rotation_matrix.T + cs["translation"]
+    return pts @ Quaternion(ego["rotation"]).rotation_matrix.T + ego["translation"]
+
+
+def test_sweeps_see_objects_move_with_their_velocity(nusc, dataroot):
+    """Points of a moving object, 5 sweeps (0.25 s) before a keyframe, sit ``v * 0.25 s`` behind."""
+    errors = []
+    for sample in nusc.sample:
+        key = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        sweep = key
+        for _ in range(5):
+            sweep = nusc.get("sample_data", sweep["prev"])
+        dt = (key["timestamp"] - sweep["timestamp"]) * 1e-6
+        key_pts, sweep_pts = _global_points(nusc, dataroot, key["token"]), _global_points(nusc, dataroot, sweep["token"])
+        for token in sample["anns"]:
+            v = nusc.box_velocity(token)[:2]
+            speed = float(np.linalg.norm(v))
+            if not np.isfinite(speed) or speed < 2.0:
+                continue
+            box = nusc.get_box(token)
+            heading = v / speed
+            # A region covering both positions: the box stretched backwards along the motion,
+            # its bottom raised 0.15 m above the ground.
+            region = nusc.get_box(token)
+            region.wlh = box.wlh + np.array([0.6, speed * dt + 0.6, 0.0])
+            region.center = box.center - np.r_[heading * speed * dt / 2, -0.15]
+            a = key_pts[points_in_box(region, key_pts.T)]
+            b = sweep_pts[points_in_box(region, sweep_pts.T)]
+            if len(a) >= 15 and len(b) >= 8:
+                errors.append(float((a[:, :2].mean(0) - b[:, :2].mean(0)) @ heading) - speed * dt)
+    assert len(errors) >= 3
+    assert np.median(np.abs(errors)) < 0.3
 
 
 def test_same_arguments_give_same_bytes(tmp_path):
