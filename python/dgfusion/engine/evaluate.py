@@ -30,10 +30,13 @@ def run_inference(
     *,
     batch_size: int = 1,
     workers: int = 0,
-    amp: bool = False,
+    amp_dtype: torch.dtype | None = None,
     progress: bool = True,
 ) -> tuple[list[Detections], list[dict[str, Any]]]:
-    """``model`` in eval mode over ``dataset`` in order; detections (on the CPU) and metas, one per sample."""
+    """``model`` in eval mode over ``dataset`` in order; detections (on the CPU) and metas, one per sample.
+
+    ``amp_dtype`` (float16 / bfloat16): autocast on CUDA; ignored on the CPU.
+    """
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers, collate_fn=collate)
     model.to(device).eval()
     detections: list[Detections] = []
@@ -43,7 +46,8 @@ def run_inference(
         from tqdm import tqdm
 
         bar = tqdm(total=len(dataset), desc="inference", dynamic_ncols=True, mininterval=1.0)
-    autocast = torch.autocast(device_type=device.type, dtype=torch.float16) if amp and device.type == "cuda" else contextlib.nullcontext()
+    use_amp = amp_dtype is not None and device.type == "cuda"
+    autocast = torch.autocast(device_type="cuda", dtype=amp_dtype) if use_amp else contextlib.nullcontext()
     with torch.no_grad(), autocast:
         for batch in loader:
             out = model(batch.to(device, non_blocking=True))
@@ -104,8 +108,12 @@ def evaluate(
     batch_size: int = 1,
     workers: int = 0,
     progress: bool = True,
+    breakdown: bool = False,
 ) -> dict[str, Any]:
     """Evaluates ``checkpoint`` on ``eval_set``; returns the devkit summary (``mean_ap``, ``nd_score``, ...).
+
+    ``breakdown``: also the hard-instance breakdown and recall
+    (:func:`dgfusion.evaluation.breakdown.evaluate_breakdown`, ``breakdown.json`` / ``.md`` in ``out_dir``).
 
     The devkit evaluates exactly the samples of the infos (the whole split unless
     ``infos`` selects fewer). ``out_dir`` defaults to ``<checkpoint dir>/eval_<checkpoint name>``.
@@ -122,7 +130,8 @@ def evaluate(
     dataset = build_dataset(cfg, data_root, infos, split=info_split, training=False, work_dir=out)
     dev = resolve_device(device)
     detections, metas = run_inference(
-        model, dataset, dev, batch_size=batch_size, workers=workers, amp=cfg.train.amp, progress=progress
+        model, dataset, dev, batch_size=batch_size, workers=workers, progress=progress,
+        amp_dtype=getattr(torch, cfg.train.amp_dtype) if cfg.train.amp else None,
     )
     results_path = write_results(export_results(detections, metas), out / "results_nusc.json")
     summary = run_detection_eval(
@@ -132,6 +141,11 @@ def evaluate(
     report = {"checkpoint": str(checkpoint), "config_name": cfg.name, "eval_set": eval_set, "num_samples": len(metas), **summary}
     (out / "metrics.json").write_text(json.dumps(report, indent=2))
     print(format_metrics(summary))
+    if breakdown:
+        from dgfusion.evaluation.breakdown import evaluate_breakdown, to_markdown
+
+        tokens = [m["token"] for m in metas]
+        print(to_markdown(evaluate_breakdown(load_nusc(data_root, version), results_path, devkit_set, out, sample_tokens=tokens)))
     print(f"results: {results_path}\nmetrics: {out / 'metrics.json'}")
     return summary
 
@@ -147,6 +161,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--workers", type=int, default=0, help="data-loader workers")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--breakdown", action="store_true", help="also mAP/NDS by distance, visibility, volume, hardness and recall")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -157,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
         evaluate(
             load_config(args.config), args.checkpoint, args.data_root, infos=args.infos, out_dir=args.out,
             eval_set=args.eval_set, device=args.device, batch_size=args.batch_size, workers=args.workers,
-            progress=not args.no_progress,
+            progress=not args.no_progress, breakdown=args.breakdown,
         )
         return 0
 

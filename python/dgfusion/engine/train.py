@@ -113,8 +113,8 @@ def fit(
 ) -> TrainResult:
     """Trains ``model`` on ``dataset`` with ``cfg.train``; returns what was done.
 
-    ``resume``: ``True`` continues from ``work_dir/latest.pth``, a path from that
-    checkpoint. ``stop_at_step`` ends the run early (with a checkpoint) without
+    ``resume``: ``True`` continues from ``work_dir/latest.pth``; a path continues from
+    that checkpoint. ``stop_at_step`` ends the run early (with a checkpoint) without
     changing the schedule, e.g. to fit a time slot; ``--resume`` continues it.
     ``cfg.train.max_steps`` instead shortens the run and its schedule.
 
@@ -192,8 +192,8 @@ def fit(
     def save(name: str, epoch: int, in_epoch: int) -> Path:
         rng = all_gather_objects(ckpt_io.capture_rng_state(), ctx)
         path = work_dir / name
+        ckpt_io.assert_finite(raw_model)  # on every rank (their weights agree), so all stop together
         if ctx.is_main:
-            ckpt_io.assert_finite(raw_model)
             state = {
                 "format": ckpt_io.FORMAT,
                 "config_name": cfg.name,
@@ -219,7 +219,8 @@ def fit(
     result: TrainResult | None = None
     try:
         for epoch in range(start_epoch, tc.epochs):
-            if step >= total_steps:
+            if step >= total_steps or (stop_at_step is not None and step >= stop_at_step):
+                result = TrainResult(step, epoch, last_ckpt, history)
                 break
             sampler.set_epoch(epoch)
             if hasattr(dataset, "set_epoch"):  # NuScenesDataset: per-(epoch, item) augmentation draws
