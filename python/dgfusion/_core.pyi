@@ -42,3 +42,54 @@ def set_num_threads(n: int) -> None: ...
 def get_num_threads() -> int: ...
 
 # --- instance (DIPM matching, four-neighbour scatter) ---
+
+def match_instances(
+    lidar_boxes: npt.NDArray[np.float32],
+    camera_boxes: npt.NDArray[np.float32],
+    lidar_features: npt.NDArray[np.float32],
+    camera_features: npt.NDArray[np.float32],
+    lidar_labels: npt.NDArray[np.int64],
+    camera_labels: npt.NDArray[np.int64],
+    iou_threshold: float,
+    grouping: str | list[int],
+) -> tuple[
+    npt.NDArray[np.int64],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.int64],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.int64],
+    npt.NDArray[np.float32],
+]:
+    """``(eip, eip_iou, c_hip, c_hip_similarity, l_hip, l_hip_similarity)``."""
+
+def four_neighbour_cell_plan(
+    rows: npt.NDArray[np.float64], cols: npt.NDArray[np.float64], height: int, width: int
+) -> npt.NDArray[np.int64]: ...
+def four_neighbour_scatter_f32(
+    bev: npt.NDArray[np.float32],
+    rows: npt.NDArray[np.float64],
+    cols: npt.NDArray[np.float64],
+    features: npt.NDArray[np.float32],
+    weights: npt.NDArray[np.float32],
+) -> npt.NDArray[np.float32]: ...
+def four_neighbour_scatter_f64(
+    bev: npt.NDArray[np.float64],
+    rows: npt.NDArray[np.float64],
+    cols: npt.NDArray[np.float64],
+    features: npt.NDArray[np.float64],
+    weights: npt.NDArray[np.float64],
+) -> npt.NDArray[np.float64]: ...
+def four_neighbour_scatter_backward_f32(
+    grad_out: npt.NDArray[np.float32],
+    rows: npt.NDArray[np.float64],
+    cols: npt.NDArray[np.float64],
+    features: npt.NDArray[np.float32],
+    weights: npt.NDArray[np.float32],
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]: ...
+def four_neighbour_scatter_backward_f64(
+    grad_out: npt.NDArray[np.float64],
+    rows: npt.NDArray[np.float64],
+    cols: npt.NDArray[np.float64],
+    features: npt.NDArray[np.float64],
+    weights: npt.NDArray[np.float64],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...

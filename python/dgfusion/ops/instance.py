@@ -260,7 +260,7 @@ def four_neighbour_scatter(bev: Array, rows: Array, cols: Array, features: Array
         r, c = as_array(rows, "rows", dtype=np.float64), as_array(cols, "cols", dtype=np.float64)
         f, w = as_array(features, "features", dtype=b.dtype), as_array(weights, "weights", dtype=b.dtype)
         if r.size == 0 and f.size == 0 and w.size == 0 and b.ndim == 3:
-            r = c = w = r.reshape(0)
+            r, c, w = r.reshape(0), c.reshape(0), w.reshape(0)
             f = f.reshape(0, b.shape[0])
         _check_scatter_shapes(b, r, c, f, w)
         fn = _core.four_neighbour_scatter_f64 if b.dtype == np.float64 else _core.four_neighbour_scatter_f32
