@@ -241,7 +241,7 @@ fn buffer<T>(len: usize) -> Vec<T> {
     {
         const HUGE: usize = 2 << 20;
         let bytes = len * std::mem::size_of::<T>();
-        if bytes >= 2 * HUGE {
+        if bytes >= HUGE {
             let start = v.as_ptr() as usize;
             let (lo, hi) = (start.next_multiple_of(HUGE), (start + bytes) / HUGE * HUGE);
             if hi > lo {
@@ -323,7 +323,27 @@ fn cell_keys(points: &[f32], num_features: usize, grid: &VoxelGrid) -> Vec<u64> 
     let mut keys: Vec<u64> = buffer(n);
     keys.resize(n, 0);
     keys.par_chunks_mut(4096).zip(points.par_chunks(4096 * num_features)).for_each(|(k, p)| {
-        for (key, row) in k.iter_mut().zip(p.chunks_exact(num_features)) {
+        // Blocks of 8 points, axis by axis, so the divisions vectorise.
+        let mut kb = k.chunks_exact_mut(8);
+        let mut pb = p.chunks_exact(8 * num_features);
+        for (kk, pp) in (&mut kb).zip(&mut pb) {
+            let mut inside = [true; 8];
+            let mut key = [0u64; 8];
+            for axis in (0..3).rev() {
+                let mut v = [0f32; 8];
+                for j in 0..8 {
+                    v[j] = (pp[j * num_features + axis] - grid.min[axis]) / grid.voxel_size[axis];
+                }
+                for j in 0..8 {
+                    inside[j] &= (v[j] >= 0.0) & (v[j] < grid.size_f[axis]);
+                    key[j] = key[j] * grid.size[axis] + v[j] as u32 as u64;
+                }
+            }
+            for j in 0..8 {
+                kk[j] = if inside[j] { key[j] } else { DROPPED };
+            }
+        }
+        for (key, row) in kb.into_remainder().iter_mut().zip(pb.remainder().chunks_exact(num_features)) {
             *key = grid.key(row);
         }
     });
