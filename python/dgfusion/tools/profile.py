@@ -8,9 +8,11 @@ backbone, head forward and decoding). Both detectors are built from ``CONFIG``
 fuser, backbone and head), run the same batch in the same process, and the
 table reports the overhead ratio DGFusion / baseline of the whole forward.
 
-Timing: ``--warmup`` untimed forwards, then ``--repeats`` timed ones; each
-number is the median over the repeats of that component's time in one forward
-(per-sample calls such as DIPM are summed within the forward). Stages are
+Timing: ``--warmup`` untimed forwards, then ``--repeats`` timed ones, the two
+models taking turns forward by forward (so a drift of the machine's speed hits
+both alike); each number is the median over the repeats of that component's
+time in one forward (per-sample calls such as DIPM are summed within the
+forward). Stages are
 timed by wrapping the model's stage methods and hooking its submodules for the
 run only; on CUDA every boundary calls ``torch.cuda.synchronize``. Voxelisation
 (done in the data workers, not in the model) and data loading (``Dataset[i]``,
@@ -158,29 +160,49 @@ class ModelProfile:
         return sum(self.stages_ms[s] for s in present) if present else None
 
 
-def profile_model(model: nn.Module, batch, *, repeats: int = 10, warmup: int = 3, name: str = "") -> ModelProfile:
-    """Times ``model(batch)`` in eval mode, per stage; ``batch`` is already on the model's device."""
+def profile_models(models: dict[str, nn.Module], batch, *, repeats: int = 10, warmup: int = 3) -> dict[str, ModelProfile]:
+    """Times ``model(batch)`` of each model in eval mode, per stage; ``batch`` is on the models' device.
+
+    The models take turns forward by forward (A B A B ...), so a drift of the
+    machine's speed (other jobs) affects all of them alike and the ratios stay fair.
+    """
     if repeats < 1 or warmup < 0:
         raise ValueError(f"profile: repeats must be >= 1 and warmup >= 0, got {repeats} and {warmup}")
-    device = next(model.parameters()).device
-    sync = (lambda: torch.cuda.synchronize(device)) if device.type == "cuda" else (lambda: None)
-    model.eval()
-    timer = StageTimer(sync)
-    per_run: list[dict[str, float]] = []
-    counts: list[dict[str, float]] = []
-    instrument(model, timer)
+    timers: dict[str, StageTimer] = {}
+    per_run: dict[str, list[dict[str, float]]] = {name: [] for name in models}
+    counts: dict[str, list[dict[str, float]]] = {name: [] for name in models}
     try:
+        for name, model in models.items():
+            device = next(model.parameters()).device
+            sync = (lambda d=device: torch.cuda.synchronize(d)) if device.type == "cuda" else (lambda: None)
+            model.eval()
+            timers[name] = StageTimer(sync)
+            instrument(model, timers[name])
         with torch.no_grad():
             for i in range(warmup + repeats):
-                timer.take()
-                with timer.time("total"):
-                    model(batch)
-                stages = timer.take()
-                if i >= warmup:
-                    per_run.append(stages)
-                    counts.append(_instance_counts(model))
+                for name, model in models.items():
+                    timer = timers[name]
+                    timer.take()
+                    with timer.time("total"):
+                        model(batch)
+                    stages = timer.take()
+                    if i >= warmup:
+                        per_run[name].append(stages)
+                        counts[name].append(_instance_counts(model))
     finally:
-        timer.restore()
+        for timer in timers.values():
+            timer.restore()
+    return {name: _summarise(name, per_run[name], counts[name]) for name in models}
+
+
+def profile_model(model: nn.Module, batch, *, repeats: int = 10, warmup: int = 3, name: str = "") -> ModelProfile:
+    """:func:`profile_models` of one model."""
+    key = name or type(model).__name__
+    return profile_models({key: model}, batch, repeats=repeats, warmup=warmup)[key]
+
+
+def _summarise(name: str, per_run: list[dict[str, float]], counts: list[dict[str, float]]) -> ModelProfile:
+    """Medians over the runs in ms; ``enhance`` and ``ifg`` minus their timed parts become ``*_rest``."""
     labels = sorted({k for run in per_run for k in run})
     medians = {k: 1e3 * statistics.median(run.get(k, 0.0) for run in per_run) for k in labels}
     total = medians.pop("total")
@@ -190,7 +212,7 @@ def profile_model(model: nn.Module, batch, *, repeats: int = 10, warmup: int = 3
     if "ifg" in medians and any(k in medians for k in IFG_DETAIL):
         medians["ifg_rest"] = max(medians["ifg"] - sum(medians.get(k, 0.0) for k in IFG_DETAIL), 0.0)
     mean_counts = {k: statistics.fmean(c[k] for c in counts) for k in counts[0]} if counts and counts[0] else {}
-    return ModelProfile(name or type(model).__name__, medians, total, repeats, mean_counts)
+    return ModelProfile(name, medians, total, len(per_run), mean_counts)
 
 
 def time_data(dataset, cfg, *, repeats: int = 5, index: int = 0) -> dict[str, float]:
@@ -259,16 +281,8 @@ def profile_pair(
     if not models:
         models = {"dgfusion": _build(dg_cfg, checkpoint, strict=True), "baseline": _build(base_cfg, checkpoint, strict=False)}
     batch = collate([dataset[index]]).to(device)
-    profiles = {}
-    # Baseline first, then DGFusion, then the baseline again: the median of both baseline
-    # passes guards the ratio against a drift of the machine's speed during the run.
-    order = ("baseline", "dgfusion", "baseline")
-    runs: dict[str, list[ModelProfile]] = defaultdict(list)
-    for key in order:
-        model = models[key].to(device)
-        runs[key].append(profile_model(model, batch, repeats=repeats, warmup=warmup, name=key))
-    for key, found in runs.items():
-        profiles[key] = found[0] if len(found) == 1 else _merge_profiles(found)
+    models = {key: models[key].to(device) for key in ("baseline", "dgfusion")}
+    profiles = profile_models(models, batch, repeats=repeats, warmup=warmup)
     data = time_data(dataset, base_cfg, repeats=data_repeats, index=index)
     ratio = profiles["dgfusion"].total_ms / profiles["baseline"].total_ms
     return {
@@ -282,6 +296,8 @@ def profile_pair(
         "gamma": dg_cfg.dgfusion.gamma,
         "models": {k: _profile_dict(p) for k, p in profiles.items()},
         "ratio": ratio,
+        # Same encoders in both models: this ratio should be close to 1; far from it, the timing was disturbed.
+        "encoder_ratio": _encoders(profiles["dgfusion"]) / max(_encoders(profiles["baseline"]), 1e-9),
         "data": data,
     }
 
@@ -303,6 +319,9 @@ def to_markdown(result: dict) -> str:
             continue
         lines.append(f"| {label} | {_ms(a)} | {_ms(b)} |")
     lines.append(f"| **DGFusion / baseline** | | **{result['ratio']:.2f}x** |")
+    if "encoder_ratio" in result:
+        lines += ["", f"Check: the encoders are the same in both models; their time ratio is {result['encoder_ratio']:.2f} "
+                  "(far from 1 means other jobs disturbed the timing: rerun with more --repeats)."]
     data = result["data"]
     lines += [
         "",
@@ -429,10 +448,8 @@ def _instance_counts(model) -> dict[str, float]:
     }
 
 
-def _merge_profiles(found: list[ModelProfile]) -> ModelProfile:
-    stages = {k: statistics.median(p.stages_ms.get(k, 0.0) for p in found) for k in found[0].stages_ms}
-    total = statistics.median(p.total_ms for p in found)
-    return ModelProfile(found[0].name, stages, total, sum(p.repeats for p in found), found[0].counts)
+def _encoders(p: ModelProfile) -> float:
+    return p.stages_ms.get("lidar_encoder", 0.0) + p.stages_ms.get("camera_encoder", 0.0)
 
 
 def _profile_dict(p: ModelProfile) -> dict:
