@@ -56,7 +56,7 @@ struct Poly {
 }
 
 impl Poly {
-    const CAP: usize = 24;
+    const CAP: usize = 16;
 
     fn empty() -> Self {
         Poly { n: 0, v: [[0.0; 2]; Poly::CAP] }
@@ -72,9 +72,10 @@ impl Poly {
     /// Shoelace area (non-negative).
     fn area(&self) -> f64 {
         let mut twice = 0.0;
-        for i in 0..self.n {
-            let (p, q) = (self.v[i], self.v[(i + 1) % self.n]);
+        let mut p = self.v[self.n - 1];
+        for &q in &self.v[..self.n] {
             twice += p[0] * q[1] - q[0] * p[1];
+            p = q;
         }
         (twice * 0.5).abs()
     }
@@ -120,19 +121,19 @@ pub fn intersection_area(a: &BevRect, b: &BevRect) -> f64 {
     if !(a.area > 0.0 && b.area > 0.0) {
         return 0.0;
     }
-    let mut poly = Poly::empty();
-    for &c in &a.corners {
-        poly.push(c);
-    }
-    let mut scratch = Poly::empty();
+    // Ping-pong between two buffers (swapping references, not the arrays).
+    let (mut p, mut q) = (Poly::empty(), Poly::empty());
+    p.v[..4].copy_from_slice(&a.corners);
+    p.n = 4;
+    let (mut src, mut dst) = (&mut p, &mut q);
     for k in 0..4 {
-        clip(&poly, b.corners[k], b.corners[(k + 1) % 4], &mut scratch);
-        std::mem::swap(&mut poly, &mut scratch);
-        if poly.n < 3 {
+        clip(src, b.corners[k], b.corners[(k + 1) & 3], dst);
+        std::mem::swap(&mut src, &mut dst);
+        if src.n < 3 {
             return 0.0;
         }
     }
-    let inter = poly.area().min(a.area).min(b.area);
+    let inter = src.area().min(a.area).min(b.area);
     if inter.is_finite() {
         inter
     } else {
@@ -189,16 +190,36 @@ pub fn prepare(boxes: &[Box3d]) -> Vec<BevRect> {
     boxes.iter().map(BevRect::new).collect()
 }
 
-/// Row-major `(a.len(), b.len())` matrix of `f(i, j)`, parallel over rows.
-fn matrix(n: usize, m: usize, f: impl Fn(usize, usize) -> f32 + Sync) -> Vec<f32> {
+/// Row-major `(ra.len(), rb.len())` matrix of `f(i, j)`, parallel over rows, with
+/// 0 wherever the two bounding rectangles are disjoint along x (`f` would give 0).
+///
+/// A sweep along x: the columns sorted by `x_min` are scanned from
+/// `x_min(a) - widest(b)` to `x_max(a)` only; boxes with non-finite bounds overlap
+/// nothing and are left out.
+fn matrix(ra: &[BevRect], rb: &[BevRect], f: impl Fn(usize, usize) -> f32 + Sync) -> Vec<f32> {
+    let (n, m) = (ra.len(), rb.len());
     let mut out = vec![0.0f32; n * m];
     if m == 0 {
         return out;
     }
+    let finite = |r: &BevRect| r.aabb.iter().all(|v| v.is_finite());
+    let mut order: Vec<usize> = (0..m).filter(|&j| finite(&rb[j])).collect();
+    order.sort_by(|&p, &q| rb[p].aabb[0].total_cmp(&rb[q].aabb[0]));
+    let x_min: Vec<f64> = order.iter().map(|&j| rb[j].aabb[0]).collect();
+    let widest = order.iter().map(|&j| rb[j].aabb[2] - rb[j].aabb[0]).fold(0.0, f64::max);
     threads::install(|| {
         out.par_chunks_mut(m).enumerate().for_each(|(i, row)| {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = f(i, j);
+            let a = &ra[i].aabb;
+            if !finite(&ra[i]) {
+                return;
+            }
+            let start = x_min.partition_point(|&x| x < a[0] - widest);
+            for (k, &x) in x_min.iter().enumerate().skip(start) {
+                if x > a[2] {
+                    break;
+                }
+                let j = order[k];
+                row[j] = f(i, j);
             }
         })
     });
@@ -208,13 +229,13 @@ fn matrix(n: usize, m: usize, f: impl Fn(usize, usize) -> f32 + Sync) -> Vec<f32
 /// Rotated BEV IoU of every pair, row-major `(a.len(), b.len())`.
 pub fn iou_bev_matrix(a: &[Box3d], b: &[Box3d]) -> Vec<f32> {
     let (ra, rb) = (prepare(a), prepare(b));
-    matrix(a.len(), b.len(), |i, j| iou_rect(&ra[i], &rb[j]))
+    matrix(&ra, &rb, |i, j| iou_rect(&ra[i], &rb[j]))
 }
 
 /// 3D IoU of every pair, row-major `(a.len(), b.len())`.
 pub fn iou_3d_matrix(a: &[Box3d], b: &[Box3d]) -> Vec<f32> {
     let (ra, rb) = (prepare(a), prepare(b));
-    matrix(a.len(), b.len(), |i, j| iou_3d_prepared(&a[i], &ra[i], &b[j], &rb[j]))
+    matrix(&ra, &rb, |i, j| iou_3d_prepared(&a[i], &ra[i], &b[j], &rb[j]))
 }
 
 /// Rotated BEV IoU of the pairs `(a[i], b[i])`; the lengths must match.
@@ -284,6 +305,30 @@ mod tests {
         }
         assert!(iou_bev_matrix(&a, &[]).is_empty());
         assert!(iou_bev_aligned(&a, &b).is_err());
+    }
+
+    #[test]
+    fn sweep_matches_all_pairs() {
+        let mut s = 7u64;
+        let mut rnd = move || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 40) as f32) / (1u64 << 24) as f32
+        };
+        let mut boxes: Vec<Box3d> = (0..300)
+            .map(|_| Box3d { x: rnd() * 60.0 - 30.0, y: rnd() * 20.0, z: rnd(), dx: rnd() * 15.0, dy: rnd() * 3.0, dz: 1.0 + rnd(), yaw: rnd() * 7.0 })
+            .collect();
+        boxes[5].x = f32::NAN;
+        boxes[9].dx = f32::INFINITY;
+        let (a, b) = boxes.split_at(140);
+        let bev = iou_bev_matrix(a, b);
+        let d3 = iou_3d_matrix(a, b);
+        for i in 0..a.len() {
+            for j in 0..b.len() {
+                assert_eq!(bev[i * b.len() + j], iou_bev(&a[i], &b[j]));
+                assert_eq!(d3[i * b.len() + j], iou_3d(&a[i], &b[j]));
+            }
+        }
+        assert!(bev.iter().filter(|&&v| v > 0.0).count() > 100);
     }
 
     fn arb_box_sized(min_size: f32) -> impl Strategy<Value = Box3d> {
