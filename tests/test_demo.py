@@ -15,7 +15,7 @@ def test_quick_demo_writes_the_report(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--quick", "--no-progress"]) == 0
     printed = capsys.readouterr().out
-    assert re.findall(r"^\[(\d)/7\]", printed, flags=re.M) == [str(k) for k in range(1, 8)]
+    assert re.findall(r"^\[(\d)/6\]", printed, flags=re.M) == [str(k) for k in range(1, 7)]
     report = (out / "report.md").read_text()
     for heading in ("nuScenes metrics", "hard-instance breakdown", "recall at 3D IoU", "Latency per component"):
         assert heading in report

@@ -1,16 +1,19 @@
 """``dgfusion demo [--out DIR]``: the end-to-end demo, from data to a report.
 
 1. make a small synthetic nuScenes-format dataset (both kinds of hard instance);
-2-3. train ``bevfusion_small`` and ``dgfusion_small`` briefly on it (same steps, same data);
-4. evaluate both on its val split with the devkit, the hard-instance breakdown and recall;
-5. profile both (per-component latency, the trained weights, the same sample);
-6. draw pictures (BEV, cameras, instance pairs, training curves);
-7. write ``DIR/report.md`` with the tables and the pictures.
+2. train ``bevfusion_small`` and ``dgfusion_small`` briefly on it (same steps, same data);
+3. evaluate both on its val split with the devkit, the hard-instance breakdown and recall;
+4. profile both (per-component latency, the trained weights, the same sample);
+5. draw pictures (BEV, cameras, instance pairs, training curves);
+6. write ``DIR/report.md`` with the tables and the pictures.
 
-The defaults are sized to finish in well under 10 minutes on 2 CPU cores; the
-model numbers after so few steps show the pipeline working, not the paper's
-accuracy. Each stage prints a ``[k/7]`` line with the elapsed time, training and
-inference show progress bars.
+The two models train in alternating chunks of ``chunk_steps`` (each chunk resumes
+the last checkpoint exactly, on the full schedule of ``steps``), so both always
+have the same number of steps; when the next round would not fit the time budget
+(``--time-budget``, default 9 minutes, minus a reserve for stages 3-6) training
+stops early for both and the report says so. The model numbers after so few
+steps show the pipeline working, not the paper's accuracy. Each stage prints a
+``[k/6]`` line with the elapsed time; training and inference show progress bars.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import torch
 
 MODELS = ("bevfusion_small", "dgfusion_small")
 LABELS = {"bevfusion_small": "BEVFusion", "dgfusion_small": "DGFusion"}
-STAGES = 7
+STAGES = 6
 
 
 @dataclass
@@ -35,7 +38,10 @@ class DemoSettings:
 
     scenes: int = 3
     samples_per_scene: int = 4
-    steps: int = 30
+    steps: int = 40
+    chunk_steps: int = 10
+    time_budget: float = 540.0  # seconds for the whole demo
+    reserve: float = 100.0  # seconds kept for evaluation, profile, pictures and report
     batch_size: int = 1
     lr: float = 1.0e-3
     warmup_steps: int = 5
@@ -48,11 +54,12 @@ class DemoSettings:
     @classmethod
     def quick(cls) -> "DemoSettings":
         """The smallest run that still goes through every stage (for tests)."""
-        return cls(scenes=2, samples_per_scene=2, steps=2, warmup_steps=1, profile_repeats=1, profile_warmup=0)
+        return cls(scenes=2, samples_per_scene=2, steps=2, chunk_steps=1, warmup_steps=1, profile_repeats=1,
+                   profile_warmup=0)
 
 
 class _Progress:
-    """``[k/7] stage ... (elapsed)`` lines on stdout."""
+    """``[k/6] stage ... (elapsed)`` lines on stdout."""
 
     def __init__(self) -> None:
         self.start = time.perf_counter()
@@ -99,11 +106,9 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None) -> Path:
              for split in ("train", "val")}
     progress.end()
 
-    trained = {}
-    for name, cfg in configs.items():
-        progress.begin(f"train {name}: {s.steps} steps, batch {s.batch_size}")
-        trained[name] = _train(cfg, data_root, out / "work" / name, s)
-        progress.end()
+    progress.begin(f"train both: up to {s.steps} steps each, batch {s.batch_size}, alternating chunks of {s.chunk_steps}")
+    trained = _train_both(configs, data_root, out / "work", s, progress)
+    progress.end()
 
     progress.begin(f"evaluate both on val ({len(infos['val'])} samples): devkit, breakdown, recall")
     evals = {name: _evaluate(configs[name], trained[name], data_root, version, out / "eval" / name, s) for name in MODELS}
@@ -143,22 +148,39 @@ def _camera_size(model_size) -> tuple[int, int]:
     return (int(round(h * 1.5)), int(w))
 
 
-def _train(cfg, data_root: Path, work_dir: Path, s: DemoSettings) -> dict:
+def _train_both(configs: dict, data_root: Path, work: Path, s: DemoSettings, progress: _Progress) -> dict:
+    """Trains the models in alternating chunks until ``s.steps`` or the time budget; same steps for both."""
     from dgfusion.engine.train import train
 
-    if work_dir.exists():
-        shutil.rmtree(work_dir)
-    start = time.perf_counter()
-    # epochs only bounds the run: train.max_steps (the demo's steps) ends it and sets the schedule.
-    result = train(cfg, data_root, work_dir, epochs=10_000, progress=s.progress, device=s.device)
-    return {
-        "work_dir": work_dir,
-        "checkpoint": result.checkpoint,
-        "steps": result.step,
-        "first_loss": result.losses[0] if result.losses else float("nan"),
-        "last_loss": result.losses[-1] if result.losses else float("nan"),
-        "seconds": time.perf_counter() - start,
-    }
+    trained = {name: {"work_dir": work / name, "steps": 0, "seconds": 0.0, "losses": []} for name in configs}
+    for t in trained.values():
+        if t["work_dir"].exists():
+            shutil.rmtree(t["work_dir"])
+    done = 0
+    while done < s.steps:
+        target = min(done + s.chunk_steps, s.steps)
+        round_start = time.perf_counter()
+        for name, cfg in configs.items():
+            t = trained[name]
+            start = time.perf_counter()
+            # epochs only bounds the run: train.max_steps (the demo's steps) ends it and sets the schedule.
+            result = train(cfg, data_root, t["work_dir"], resume=done > 0, epochs=10_000, stop_at_step=target,
+                           progress=s.progress, device=s.device)
+            t.update(steps=result.step, checkpoint=result.checkpoint)
+            t["seconds"] += time.perf_counter() - start
+            t["losses"] += list(result.losses)
+        done = target
+        round_s = time.perf_counter() - round_start
+        print(f"    both models at step {done}/{s.steps} (round {round_s:.0f} s, at {progress.elapsed():.0f} s)", flush=True)
+        if done < s.steps and progress.elapsed() + round_s * 1.1 + s.reserve > s.time_budget:
+            print(f"    time budget: stopping both models at step {done} (next round would end past "
+                  f"{s.time_budget - s.reserve:.0f} s)", flush=True)
+            break
+    for t in trained.values():
+        t["first_loss"] = t["losses"][0] if t["losses"] else float("nan")
+        t["last_loss"] = t["losses"][-1] if t["losses"] else float("nan")
+        t["stopped_early"] = t["steps"] < s.steps
+    return trained
 
 
 def _evaluate(cfg, trained: dict, data_root: Path, version: str, out: Path, s: DemoSettings) -> dict:
@@ -228,13 +250,16 @@ def _write_report(out: Path, s: DemoSettings, infos: dict, trained: dict, evals:
         t = trained[n]
         train_rows.append(f"| {LABELS[n]} | {t['steps']} | {t['first_loss']:.3f} | {t['last_loss']:.3f} | {t['seconds']:.0f} |")
     timing = "\n".join(f"- {stage}: {sec:.0f} s" for stage, sec in progress.timings.items())
+    stopped = (f" of the planned {s.steps}: stopped by the {s.time_budget:.0f} s time budget"
+               if trained[a]["stopped_early"] else "")
     sections = [
         ("Set-up", (
             f"Synthetic nuScenes-format data: {s.scenes} scenes x {s.samples_per_scene} keyframes "
             f"({len(infos['train'])} train, {len(infos['val'])} val samples) with LiDAR-hard and camera-hard "
-            f"instances, in `data/`. Both models trained {s.steps} steps (batch {s.batch_size}, AdamW lr "
-            f"{s.lr:g}, warm-up {s.warmup_steps} steps) from the same seed on the same samples; after so few "
-            "steps the numbers show the pipeline working, not the paper's accuracy.\n\n" + "\n".join(train_rows)
+            f"instances, in `data/`. Both models trained {trained[a]['steps']} steps{stopped} (batch {s.batch_size}, "
+            f"AdamW lr {s.lr:g}, warm-up {s.warmup_steps} steps, cosine schedule over {s.steps} steps) from the "
+            "same seed on the same samples; after so few steps the numbers show the pipeline working, not the "
+            "paper's accuracy.\n\n" + "\n".join(train_rows)
         )),
         ("Training curves", rep.image(pictures["curves"], out, "training curves")),
         ("nuScenes metrics (devkit, val)", rep.metrics_table(summaries) + "\n\n" + rep.per_class_table(summaries)),
@@ -259,7 +284,8 @@ def _write_report(out: Path, s: DemoSettings, infos: dict, trained: dict, evals:
     path.write_text(text)
     (out / "report.json").write_text(json.dumps({
         "settings": s.__dict__,
-        "training": {n: {k: (str(v) if isinstance(v, Path) else v) for k, v in t.items()} for n, t in trained.items()},
+        "training": {n: {k: (str(v) if isinstance(v, Path) else v) for k, v in t.items() if k != "losses"}
+                     for n, t in trained.items()},
         "metrics": {LABELS[n]: evals[n]["summary"] for n in MODELS},
         "profile_ratio": profile["ratio"],
         "stage_seconds": progress.timings,
@@ -274,6 +300,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=d.scenes, help=f"synthetic scenes (default {d.scenes})")
     parser.add_argument("--samples-per-scene", type=int, default=d.samples_per_scene,
                         help=f"keyframes per scene (default {d.samples_per_scene})")
+    parser.add_argument("--time-budget", type=float, default=d.time_budget,
+                        help=f"seconds for the whole demo; training stops early to fit (default {d.time_budget:.0f})")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device for training and inference (default cpu)")
     parser.add_argument("--quick", action="store_true", help="the smallest run through every stage (seconds, not minutes)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines stay)")
@@ -284,7 +312,7 @@ def run(args: argparse.Namespace) -> int:
 
     def go() -> int:
         s = DemoSettings.quick() if args.quick else DemoSettings(
-            scenes=args.scenes, samples_per_scene=args.samples_per_scene, steps=args.steps)
+            scenes=args.scenes, samples_per_scene=args.samples_per_scene, steps=args.steps, time_budget=args.time_budget)
         s.progress = not args.no_progress
         s.device = args.device
         if s.steps < 1 or s.scenes < 2 or s.samples_per_scene < 1:
