@@ -74,8 +74,6 @@ pub fn cell_plan(rows: &[f64], cols: &[f64], height: usize, width: usize) -> Res
     Ok(CellPlan { height, width, cells })
 }
 
-/// Channels per block of the dense forward (one 64-byte line of `f32`).
-const BLOCK: usize = 16;
 /// Features per parallel job of the backward.
 const FEATURE_CHUNK: usize = 2048;
 
@@ -131,54 +129,147 @@ pub fn scatter_forward<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, fea
         }
         return Ok(out);
     }
-    let mut out = vec![T::default(); bev.len()];
-    threads::install(|| {
-        out.par_chunks_mut(BLOCK * hw).enumerate().for_each_init(
-            || vec![T::default(); BLOCK * hw],
-            |scratch, (b, planes)| forward_block(bev, channels, plan, features, weights, b * BLOCK, planes, scratch),
-        )
-    });
-    Ok(out)
+    let row_bytes = plan.width * channels * std::mem::size_of::<T>();
+    let band_rows = (BAND_BYTES / row_bytes.max(1)).clamp(1, plan.height);
+    Ok(forward_banded(bev, channels, plan, features, weights, band_rows))
 }
 
-/// Channels `c0..c0 + planes.len() / HW` of the dense forward, accumulated in `scratch`,
-/// a cell-major `(HW, BLOCK)` copy of the block, so each feature touches four short
-/// contiguous runs.
-#[allow(clippy::too_many_arguments)]
-fn forward_block<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features: &[T], weights: &[T], c0: usize, planes: &mut [T], scratch: &mut [T]) {
-    let hw = plan.area();
-    let bw = planes.len() / hw;
-    let src = &bev[c0 * hw..(c0 + bw) * hw];
-    for (cell, s) in scratch.chunks_exact_mut(BLOCK).enumerate() {
-        for j in 0..bw {
-            s[j] = src[j * hw + cell];
+/// Cells per tile of the band copies between `(C, cells)` and `(cells, C)`.
+const TILE: usize = 32;
+
+/// A zeroed vector of `len` values. On Linux, buffers of several MiB ask for
+/// transparent huge pages: first-touch faults on 4 KiB pages cost more than the
+/// writes that follow (the same reasoning as the voxeliser's buffers).
+fn huge_page_zeros<T: Real>(len: usize) -> Vec<T> {
+    let v = vec![T::default(); len];
+    #[cfg(target_os = "linux")]
+    {
+        const HUGE: usize = 2 << 20;
+        let (start, bytes) = (v.as_ptr() as usize, len * std::mem::size_of::<T>());
+        let (lo, hi) = (start.next_multiple_of(HUGE), (start + bytes) / HUGE * HUGE);
+        if hi > lo {
+            // SAFETY: [lo, hi) lies inside this vector's allocation; MADV_HUGEPAGE only changes
+            // how the kernel backs pages not touched yet and fails harmlessly when unsupported.
+            unsafe { libc::madvise(lo as *mut libc::c_void, hi - lo, libc::MADV_HUGEPAGE) };
         }
     }
-    for (k, cells) in plan.cells.iter().enumerate() {
-        let f = &features[k * channels + c0..k * channels + c0 + bw];
-        let w = weights[k];
-        let mut v = [T::default(); BLOCK];
-        if let Ok(full) = <&[T; BLOCK]>::try_from(f) {
-            for j in 0..BLOCK {
-                v[j] = w * full[j];
-            }
+    v
+}
+
+/// Bytes of the cell-major accumulator of one band of rows (fits a 2 MiB L2 with room
+/// for the streams around it).
+const BAND_BYTES: usize = 1 << 20;
+
+/// The dense forward, in bands of whole map rows.
+///
+/// Pass 1 streams through the features once and writes `w_k * f_k` into per-band
+/// lists (a feature whose neighbours straddle two bands goes into both), in
+/// increasing `k`. Pass 2, one band per job, copies the band of `bev` into a
+/// cell-major `(cells, C)` accumulator small enough for L2, adds its list in order
+/// (four contiguous runs of `C` values per feature) and copies the band back into
+/// the `(C, H, W)` output. Every memory stream is sequential except the in-cache
+/// accumulator.
+fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features: &[T], weights: &[T], band_rows: usize) -> Vec<T> {
+    let (h, w, c) = (plan.height, plan.width, channels);
+    let hw = h * w;
+    let band_cells = band_rows * w;
+    let bands = h.div_ceil(band_rows);
+    // `cell / band_cells` without an integer division per cell (they dominated pass 1):
+    // a float estimate, corrected by one step where rounding put it across a boundary.
+    let inverse = 1.0 / band_cells as f64;
+    let band_of = |cell: usize| {
+        let b = (cell as f64 * inverse) as usize;
+        if b * band_cells > cell {
+            b - 1
+        } else if (b + 1) * band_cells <= cell {
+            b + 1
         } else {
-            for (vj, &fj) in v.iter_mut().zip(f) {
-                *vj = w * fj;
-            }
+            b
         }
-        for cell in valid(cells) {
-            let s: &mut [T; BLOCK] = (&mut scratch[cell * BLOCK..(cell + 1) * BLOCK]).try_into().unwrap();
-            for j in 0..BLOCK {
-                s[j] += v[j];
+    };
+    // The bands a feature touches: its top row's (cells 0 and 2) and bottom row's (1 and 3).
+    let touched = |cells: &[i64; 4]| -> [Option<usize>; 2] {
+        let band = |a: i64, b: i64| {
+            let cell = if a >= 0 { a } else { b };
+            (cell >= 0).then(|| band_of(cell as usize))
+        };
+        let (top, bottom) = (band(cells[0], cells[2]), band(cells[1], cells[3]));
+        [top, if bottom == top { None } else { bottom }]
+    };
+    let mut start = vec![0usize; bands + 1];
+    for cells in &plan.cells {
+        for b in touched(cells).into_iter().flatten() {
+            start[b + 1] += 1;
+        }
+    }
+    for b in 0..bands {
+        start[b + 1] += start[b];
+    }
+    // Pass 1: per entry, the band-local cells (u32::MAX: skip) and the weighted feature.
+    let entries = start[bands];
+    let mut local = vec![[u32::MAX; 4]; entries];
+    let mut weighted = huge_page_zeros::<T>(entries * c);
+    let mut next = start.clone();
+    for (k, cells) in plan.cells.iter().enumerate() {
+        let f = &features[k * c..(k + 1) * c];
+        for b in touched(cells).into_iter().flatten() {
+            let e = next[b];
+            next[b] += 1;
+            let base = (b * band_cells) as i64;
+            for (l, &cell) in local[e].iter_mut().zip(cells) {
+                if cell >= base && cell < base + band_cells as i64 {
+                    *l = (cell - base) as u32;
+                }
+            }
+            for (o, &x) in weighted[e * c..(e + 1) * c].iter_mut().zip(f) {
+                *o = weights[k] * x;
             }
         }
     }
-    for (j, plane) in planes.chunks_exact_mut(hw).enumerate() {
-        for (cell, o) in plane.iter_mut().enumerate() {
-            *o = scratch[cell * BLOCK + j];
+    // Pass 2: each band owns its rows of every output plane.
+    let mut out = vec![T::default(); bev.len()];
+    let mut band_planes: Vec<Vec<&mut [T]>> = (0..bands).map(|_| Vec::with_capacity(c)).collect();
+    for plane in out.chunks_mut(hw) {
+        let mut rest = plane;
+        for planes in band_planes.iter_mut() {
+            let len = band_cells.min(rest.len());
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(len);
+            planes.push(head);
+            rest = tail;
         }
     }
+    let work = |acc: &mut Vec<T>, (b, mut planes): (usize, Vec<&mut [T]>)| {
+        let (p0, n) = (b * band_cells, planes[0].len());
+        acc.resize(n * c, T::default());
+        // Tiles of TILE cells x all channels keep the strided side of the copies in L1.
+        for t0 in (0..n).step_by(TILE) {
+            let t1 = (t0 + TILE).min(n);
+            for (ch, plane) in bev.chunks_exact(hw).enumerate() {
+                for (p, &x) in (t0..t1).zip(&plane[p0 + t0..p0 + t1]) {
+                    acc[p * c + ch] = x;
+                }
+            }
+        }
+        for e in start[b]..start[b + 1] {
+            let v = &weighted[e * c..(e + 1) * c];
+            for &l in local[e].iter().filter(|&&l| l != u32::MAX) {
+                let row = &mut acc[l as usize * c..(l as usize + 1) * c];
+                for (a, &x) in row.iter_mut().zip(v) {
+                    *a += x;
+                }
+            }
+        }
+        for t0 in (0..n).step_by(TILE) {
+            let t1 = (t0 + TILE).min(n);
+            for (ch, plane) in planes.iter_mut().enumerate() {
+                for (p, o) in (t0..t1).zip(&mut plane[t0..t1]) {
+                    *o = acc[p * c + ch];
+                }
+            }
+        }
+    };
+    threads::install(|| band_planes.into_par_iter().enumerate().for_each_init(Vec::new, work));
+    out
 }
 
 /// Lanes of [`lane_dot`].
@@ -324,6 +415,9 @@ mod tests {
             sparse = scatter_forward(&sparse, c, &one, &f[i * c..(i + 1) * c], &wt[i..i + 1]).unwrap();
         }
         assert_eq!(dense, sparse);
+        for band_rows in [1, 2, 3, 7, 20] {
+            assert_eq!(forward_banded(&bev, c, &plan, &f, &wt, band_rows), sparse, "bands of {band_rows} rows");
+        }
         let g: Vec<f32> = (0..c * h * w).map(|i| (i as f32 * 0.7).cos()).collect();
         let (gf, gw) = scatter_backward(&g, c, &plan, &f, &wt).unwrap();
         for i in 0..k {
