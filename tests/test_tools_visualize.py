@@ -112,3 +112,16 @@ def test_curves_png(tmp_path):
     _assert_png(draw_curves(tmp_path / "curves.png", {"a": work, "b": work / "log.jsonl"}))
     with pytest.raises(FileNotFoundError, match="no training log"):
         read_log(tmp_path / "missing")
+
+
+def test_command_draws_curves_of_work_dirs(tmp_path, capsys):
+    from dgfusion.cli import main
+
+    work = tmp_path / "run"
+    work.mkdir()
+    (work / "log.jsonl").write_text("\n".join(json.dumps({"kind": "step", "step": s, "lr": 1e-4, "loss": 1.0 / s})
+                                              for s in range(1, 6)))
+    assert main(["visualize", "--work-dir", str(work), "--out", str(tmp_path / "pics")]) == 0
+    assert capsys.readouterr().out.strip().endswith("curves.png")
+    _assert_png(tmp_path / "pics" / "curves.png")
+    assert main(["visualize", "--out", str(tmp_path / "none")]) == 2  # nothing asked: a one-line error
