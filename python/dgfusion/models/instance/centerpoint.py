@@ -23,6 +23,7 @@ from torch import nn
 
 from dgfusion.conventions import CLASS_TO_LABEL, BevGrid
 from dgfusion.models.instance.config import DGFusionConfig
+from dgfusion.models.instance.layout import conv2d
 
 REGRESSION_HEADS: tuple[tuple[str, int], ...] = (("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2))
 HEATMAP_PRIOR_BIAS = -2.19  # CenterPoint's heatmap bias init, sigmoid = 0.1
@@ -121,6 +122,8 @@ class _TaskHead(nn.Module):
 
     def __init__(self, channels: int, num_classes: int, convs: int) -> None:
         super().__init__()
+        self.num_classes = num_classes
+        self.convs = convs
         self.outputs = (("heatmap", num_classes),) + REGRESSION_HEADS
         if convs == 1:
             self.merged = nn.Conv2d(channels, sum(n for _, n in self.outputs), 3, padding=1)
@@ -138,16 +141,63 @@ class _TaskHead(nn.Module):
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         if self.merged is not None:
-            parts = self.merged(x).split([n for _, n in self.outputs], dim=1)
-            return {name: part for (name, _), part in zip(self.outputs, parts)}
+            return self.split(self.merged(x))
         return {name: branch(x) for name, branch in self.branches.items()}
+
+    def split(self, merged: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The stacked outputs ``(B, n_cls + 10, H, W)`` of the merged conv as named maps."""
+        parts = merged.split([n for _, n in self.outputs], dim=1)
+        return {name: part for (name, _), part in zip(self.outputs, parts)}
+
+    def heatmap(self, x: torch.Tensor) -> torch.Tensor:
+        """Only the heatmap logits ``(B, n_cls, H, W)``."""
+        if self.merged is not None:
+            return F.conv2d(x, self.merged.weight[: self.num_classes], self.merged.bias[: self.num_classes], padding=1)
+        return self.branches["heatmap"](x)
+
+    def regression_layers(self) -> list[_Layer]:
+        """The regression branches as a plan of convs, one per layer, all five branches in it.
+
+        ``convs == 1``: the regression rows of the merged conv. Otherwise the first
+        layer stacks the branches' weights, the inner layers are grouped by branch,
+        the final layer is block-diagonal (each branch reads its own channels), and
+        each conv-BN-ReLU layer carries its BatchNorm's running statistics.
+        """
+        if self.merged is not None:
+            return [_Layer(self.merged.weight[self.num_classes :], self.merged.bias[self.num_classes :], 1, None)]
+        branches = [self.branches[name] for name, _ in REGRESSION_HEADS]
+        layers = []
+        for layer in range(self.convs - 1):
+            convs, norms = [branch[layer][0] for branch in branches], [branch[layer][1] for branch in branches]
+            stats = tuple(torch.cat([getattr(n, key) for n in norms]) for key in ("running_mean", "running_var", "weight", "bias"))
+            weight = torch.cat([c.weight for c in convs])
+            layers.append(_Layer(weight, None, 1 if layer == 0 else len(branches), stats + (norms[0].eps,)))
+        finals = [branch[-1] for branch in branches]
+        channels = len(finals) * finals[0].in_channels
+        weight = torch.block_diag(*[f.weight.flatten(1) for f in finals]).view(-1, channels, 3, 3)
+        layers.append(_Layer(weight, torch.cat([f.bias for f in finals]), 1, None))
+        return layers
+
+
+@dataclass
+class _Layer:
+    """One valid 3x3 conv of a regression plan; ``norm`` = (mean, var, weight, bias, eps) of an
+    eval-mode BatchNorm followed by ReLU, or None for the final conv."""
+
+    weight: torch.Tensor
+    bias: torch.Tensor | None
+    groups: int
+    norm: tuple | None
 
 
 class CenterPointHead(nn.Module):
     """Proposal head on one BEV map ``(B, C_in, H, W)``, CenterPoint's nuScenes settings.
 
     ``forward`` returns one dict per task group with ``heatmap (B, n_cls, H, W)``
-    logits and the regression maps of :data:`REGRESSION_HEADS`.
+    logits and the regression maps of :data:`REGRESSION_HEADS`. With
+    ``dense_regression=False`` (evaluation: only the peaks' boxes are needed) each
+    dict holds the heatmap and ``shared``, the shared conv's map ``(B, C, H, W)``,
+    and :meth:`decode` evaluates the regression branches at the top-k cells only.
     """
 
     def __init__(self, in_channels: int, cfg: DGFusionConfig, grid: BevGrid) -> None:
@@ -159,15 +209,42 @@ class CenterPointHead(nn.Module):
         self.gaussian_overlap = cfg.gaussian_overlap
         self.min_radius = cfg.min_radius
         self.regression_weight = cfg.regression_weight
+        self.convs = cfg.proposal_head_convs
         self.register_buffer("code_weights", torch.tensor(cfg.code_weights, dtype=torch.float32), persistent=False)
+        # Decoding runs all tasks at once on a (task, class slot) layout padded to the
+        # largest task: ``task_channels`` indexes the concatenated heatmap channels (the
+        # extra index ``num_channels`` is a -inf filler), ``task_label_table`` the labels.
+        sizes = [len(labels) for labels in self.task_labels]
+        slots = max(sizes)
+        offsets = [sum(sizes[:t]) for t in range(len(sizes))]
+        channels = [[offsets[t] + j if j < n else sum(sizes) for j in range(slots)] for t, n in enumerate(sizes)]
+        table = [labels + [-1] * (slots - len(labels)) for labels in self.task_labels]
+        self.register_buffer("task_channels", torch.tensor(channels, dtype=torch.int64), persistent=False)
+        self.register_buffer("task_label_table", torch.tensor(table, dtype=torch.int64), persistent=False)
+        self.register_buffer("task_sizes", torch.tensor(sizes, dtype=torch.int64), persistent=False)
         self.shared = _conv_bn_relu(in_channels, cfg.proposal_channels)
         self.tasks = nn.ModuleList(
             _TaskHead(cfg.proposal_channels, len(labels), cfg.proposal_head_convs) for labels in self.task_labels
         )
 
-    def forward(self, bev: torch.Tensor) -> list[dict[str, torch.Tensor]]:
-        x = self.shared(bev)
-        return [task(x) for task in self.tasks]
+    def forward(self, bev: torch.Tensor, dense_regression: bool = True) -> list[dict[str, torch.Tensor]]:
+        conv, norm, relu = self.shared
+        x = relu(norm(conv2d(bev, conv.weight, conv.bias, padding=1)))
+        if not dense_regression:
+            return [{"heatmap": heat, "shared": x} for heat in self._heatmaps(x)]
+        if self.convs > 1:
+            return [task(x) for task in self.tasks]
+        # Single-conv branches of all tasks: one conv with every task's outputs stacked.
+        merged = conv2d(x, torch.cat([t.merged.weight for t in self.tasks]), torch.cat([t.merged.bias for t in self.tasks]), padding=1)
+        parts = merged.split([t.merged.out_channels for t in self.tasks], dim=1)
+        return [task.split(part) for task, part in zip(self.tasks, parts)]
+
+    def _heatmaps(self, x: torch.Tensor) -> list[torch.Tensor]:
+        if self.convs > 1:
+            return [task.heatmap(x) for task in self.tasks]
+        weight = torch.cat([t.merged.weight[: t.num_classes] for t in self.tasks])
+        bias = torch.cat([t.merged.bias[: t.num_classes] for t in self.tasks])
+        return list(conv2d(x, weight, bias, padding=1).split([t.num_classes for t in self.tasks], dim=1))
 
     # ----------------------------------------------------------------- targets
 
@@ -240,38 +317,135 @@ class CenterPointHead(nn.Module):
     def decode(self, preds: list[dict[str, torch.Tensor]], score_threshold: float) -> list[Proposals]:
         """Top-k per task of the max-pool-NMSed sigmoid heatmaps; scores below the threshold dropped.
 
-        Returns one :class:`Proposals` per sample; boxes are 9-dim, detached.
+        All tasks and samples at once: one sigmoid and peak filter over the
+        concatenated heatmaps, a top-k per class, then one top-k over the
+        ``(B, task, class slot * k)`` layout, one gather (or, for ``dense_regression=False`` outputs, the
+        regression evaluated at the top-k cells); the same proposals as a loop over
+        tasks and samples with ``max_pool2d``.
+        Returns one :class:`Proposals` per sample, in task order, each task's in
+        descending score; boxes are 9-dim, detached.
         """
-        batch = preds[0]["heatmap"].shape[0]
-        parts: list[list[Proposals]] = [[] for _ in range(batch)]
-        for pred, labels in zip(preds, self.task_labels):
-            heat = pred["heatmap"].float().sigmoid()
-            b, n_cls, h, w = heat.shape
-            peaks = F.max_pool2d(heat, self.nms_kernel, stride=1, padding=self.nms_kernel // 2)
-            heat = heat * (heat == peaks)
-            scores, index = heat.reshape(b, -1).topk(min(self.top_k, n_cls * h * w), dim=1)
-            classes, pixel = index // (h * w), index % (h * w)
-            rows, cols = pixel // w, pixel % w
+        heat = torch.cat([p["heatmap"] for p in preds], dim=1).float().sigmoid()
+        b, _, h, w = heat.shape
+        heat = heat * (heat == local_max(heat, self.nms_kernel))
+        # A task's top k over its classes lie in the union of its classes' top k.
+        class_scores, class_pixels = heat.reshape(b, -1, h * w).topk(min(self.top_k, h * w), dim=2)  # (B, n, k)
+        k = class_scores.shape[2]
+        filler = class_scores.new_full((b, 1, k), float("-inf"))
+        slots = self.task_channels.flatten()
+        per_task = torch.cat((class_scores, filler), dim=1)[:, slots].reshape(b, len(preds), -1)  # (B, T, slots * k)
+        scores, index = per_task.topk(min(self.top_k, per_task.shape[2]), dim=2)  # (B, T, K)
+        pixels = torch.cat((class_pixels, class_pixels[:, :1]), dim=1)[:, slots].reshape(b, len(preds), -1)
+        slot, pixel = index // k, pixels.gather(2, index)
+        rows, cols = pixel // w, pixel % w
+        if "shared" in preds[0]:
+            regression = self.regression_at_cells(preds[0]["shared"], rows, cols)
+        else:
+            regression = torch.stack([_gather_regression(p, pixel[:, t]) for t, p in enumerate(preds)], dim=1)
+        boxes = _boxes_from_regression(regression, rows, cols, self.grid)  # (B, T, K, 9)
+        labels = self.task_label_table.unsqueeze(0).expand(b, -1, -1).gather(2, slot)
+        keep = (slot < self.task_sizes.view(1, -1, 1)) & (scores >= score_threshold)
+        return _split_samples(boxes.flatten(1, 2), scores.flatten(1), labels.flatten(1), keep.flatten(1))
 
-            def gather(name: str) -> torch.Tensor:
-                m = pred[name].float()
-                return m.reshape(b, m.shape[1], h * w).gather(2, pixel.unsqueeze(1).expand(-1, m.shape[1], -1)).transpose(1, 2)
+    def regression_at_cells(self, shared: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+        """The regression ``(B, T, K, 10)`` of task ``t``'s branches at cells ``rows, cols (B, T, K)``
+        of the shared map ``shared (B, C, H, W)``, computed at those cells only.
 
-            reg, z, dim, rot, vel = (gather(name) for name, _ in REGRESSION_HEADS)
-            rc = torch.stack((rows + reg[..., 1], cols + reg[..., 0]), dim=-1)
-            xy = self.grid.to_metric(rc)
-            yaw = torch.atan2(rot[..., 0], rot[..., 1]).unsqueeze(-1)
-            boxes = torch.cat((xy, z, dim.clamp(-LOG_DIM_LIMIT, LOG_DIM_LIMIT).exp(), yaw, vel), dim=-1)
-            task_labels = torch.tensor(labels, device=heat.device)[classes]
-            for i in range(b):
-                keep = scores[i] >= score_threshold
-                parts[i].append(Proposals(boxes[i][keep], scores[i][keep], task_labels[i][keep]))
-        return [
-            Proposals(
-                torch.cat([p.boxes for p in sample]), torch.cat([p.scores for p in sample]), torch.cat([p.labels for p in sample])
-            )
-            for sample in parts
-        ]
+        Around each cell, the ``S x S`` window (``S = 2 convs + 1``, the branches'
+        receptive field) of the shared map is gathered, zero outside the map. The
+        branches' layers then run as valid convs on the windows, all tasks at once
+        (the tasks are conv groups), and the intermediate positions outside the map
+        are zeroed: the zero padding of the dense convs, so this is :meth:`forward`'s
+        function at those cells. BatchNorm uses its running statistics, so with
+        ``convs > 1`` the head must be in eval mode.
+        """
+        if self.convs > 1 and self.training:
+            raise ValueError("CenterPointHead: regression at the peaks needs eval-mode BatchNorm (proposal_head_convs > 1)")
+        b, c, h, w = shared.shape
+        _, tasks, k = rows.shape
+        offsets = torch.arange(-self.convs, self.convs + 1, device=shared.device)
+        size = offsets.numel()
+        wr = rows[..., None, None] + offsets.view(size, 1)  # (B, T, K, S, 1)
+        wc = cols[..., None, None] + offsets.view(1, size)  # (B, T, K, 1, S)
+        inside = (wr >= 0) & (wr < h) & (wc >= 0) & (wc < w)  # (B, T, K, S, S)
+        sample = torch.arange(b, device=shared.device).view(b, 1, 1, 1, 1)
+        windows = shared[sample, :, wr.clamp(0, h - 1), wc.clamp(0, w - 1)] * inside.unsqueeze(-1)  # (B, T, K, S, S, C)
+        y = windows.permute(0, 2, 1, 5, 3, 4).reshape(b * k, tasks * c, size, size)  # tasks as channel groups
+        inside = inside.permute(0, 2, 1, 3, 4).reshape(b * k, tasks, 1, size, size)
+        plans = [task.regression_layers() for task in self.tasks]
+        for depth, layer in enumerate(plans[0]):
+            per_task = [plan[depth] for plan in plans]
+            weight = torch.cat([p.weight for p in per_task])
+            bias = None if layer.bias is None else torch.cat([p.bias for p in per_task])
+            y = _valid_conv3x3(y, weight.to(y.dtype), None if bias is None else bias.to(y.dtype), tasks * layer.groups)
+            if layer.norm is not None:
+                stats = [torch.cat([p.norm[i] for p in per_task]) for i in range(4)]
+                y = F.relu(F.batch_norm(y, *stats, training=False, eps=layer.norm[4]))
+                mask = inside[..., depth + 1 : size - depth - 1, depth + 1 : size - depth - 1]
+                y = (y.view(b * k, tasks, -1, *mask.shape[-2:]) * mask).flatten(1, 2)
+        return y.view(b, k, tasks, -1).transpose(1, 2).float()
+
+
+def _valid_conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, groups: int) -> torch.Tensor:
+    """``F.conv2d(x, weight, bias, groups=groups)`` (no padding) for many small windows ``x (N, C, S, S)``.
+
+    As im2col (strided views) and one batched matmul over the groups: on windows of 3
+    to 5 cells this is several times faster than the CPU convolution's set-up for a
+    fresh (stacked) weight.
+    """
+    n, channels, size, _ = x.shape
+    out = size - 2
+    patches = x.unfold(2, 3, 1).unfold(3, 3, 1)  # (N, C, out, out, 3, 3) view
+    cols = patches.permute(0, 1, 4, 5, 2, 3).reshape(n, groups, channels // groups * 9, out * out)  # (channel, ky, kx) rows
+    y = torch.einsum("ngkl,gok->ngol", cols, weight.reshape(groups, -1, channels // groups * 9)).reshape(n, -1, out, out)
+    return y if bias is None else y + bias.view(1, -1, 1, 1)
+
+
+def local_max(heat: torch.Tensor, kernel: int) -> torch.Tensor:
+    """``F.max_pool2d(heat, kernel, stride=1, padding=kernel // 2)`` of ``heat (B, C, H, W)``.
+
+    As two separable passes of elementwise maxima of shifted views (exactly the same
+    values); on the CPU this is ~15x faster than max_pool2d's kernel.
+    """
+    r = kernel // 2
+    if r == 0:
+        return heat
+    h, w = heat.shape[-2:]
+    padded = F.pad(heat, (r, r, r, r), value=float("-inf"))
+    rows = padded[..., 0:h, :]
+    for i in range(1, kernel):
+        rows = torch.maximum(rows, padded[..., i : i + h, :])
+    out = rows[..., 0:w]
+    for j in range(1, kernel):
+        out = torch.maximum(out, rows[..., j : j + w])
+    return out
+
+
+def _gather_regression(pred: dict[str, torch.Tensor], pixel: torch.Tensor) -> torch.Tensor:
+    """The dense regression maps of one task at flat cells ``pixel (B, K)`` -> ``(B, K, 10)``."""
+    maps = torch.cat([pred[name].float() for name, _ in REGRESSION_HEADS], dim=1)
+    b, n = maps.shape[:2]
+    return maps.reshape(b, n, -1).gather(2, pixel.unsqueeze(1).expand(-1, n, -1)).transpose(1, 2)
+
+
+def _boxes_from_regression(regression: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, grid: BevGrid) -> torch.Tensor:
+    """``(..., 10)`` CenterPoint regression at integer cells ``rows, cols (...)`` -> ``(..., 9)`` boxes."""
+    reg, z, dim, rot, vel = regression.split([n for _, n in REGRESSION_HEADS], dim=-1)
+    xy = grid.to_metric(torch.stack((rows + reg[..., 1], cols + reg[..., 0]), dim=-1))
+    yaw = torch.atan2(rot[..., 0], rot[..., 1]).unsqueeze(-1)
+    return torch.cat((xy, z, dim.clamp(-LOG_DIM_LIMIT, LOG_DIM_LIMIT).exp(), yaw, vel), dim=-1)
+
+
+def _split_samples(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, keep: torch.Tensor) -> list[Proposals]:
+    """Per sample the kept rows of ``boxes (B, N, 9)``, ``scores (B, N)``, ``labels (B, N)``.
+
+    The small mask goes to the host once (one sync on CUDA for the whole batch).
+    """
+    keep_host = keep.cpu()
+    counts = keep_host.sum(dim=1).tolist()
+    index = keep_host.flatten().nonzero().squeeze(1).to(boxes.device)
+    parts = [t.flatten(0, 1)[index].split(counts) for t in (boxes, scores, labels)]
+    return [Proposals(*sample) for sample in zip(*parts)]
 
 
 def gaussian_focal_loss(logits: torch.Tensor, target: TaskTargets) -> torch.Tensor:

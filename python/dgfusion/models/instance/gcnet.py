@@ -15,6 +15,11 @@ class GlobalContext(nn.Module):
     ``(B, C, 1, 1)``, added to every cell. The value conv starts at zero (as GCNet
     zero-initialises its last transform layer) so that ``F_C' == F_C`` at the start
     of training and the pretrained camera branch is not disturbed.
+
+    The value conv is linear and the attention weights sum to 1, so
+    ``softmax(F_C^k) @ value(F_C) == value(softmax(F_C^k) @ F_C)``: we pool first and
+    apply the value conv to the ``(B, C)`` pooled vector (as GCNet does), ``H*W``
+    times less work than the value map.
     """
 
     def __init__(self, channels: int) -> None:
@@ -27,7 +32,9 @@ class GlobalContext(nn.Module):
     def forward(self, camera_bev: torch.Tensor) -> torch.Tensor:
         """``camera_bev (B, C, H, W)`` -> ``(B, C, H, W)``."""
         b, c, h, w = camera_bev.shape
-        attention = self.key(camera_bev).reshape(b, 1, h * w).softmax(dim=-1)  # (B, 1, HW)
-        values = self.value(camera_bev).reshape(b, c, h * w)  # (B, C, HW)
-        context = torch.bmm(values, attention.transpose(1, 2))  # (B, C, 1)
-        return camera_bev + context.reshape(b, c, 1, 1)
+        # The 1x1 key conv as a contraction: ~10x faster than a 1-channel conv on the CPU, any layout.
+        key = torch.einsum("bchw,c->bhw", camera_bev, self.key.weight.view(c).to(camera_bev.dtype)) + self.key.bias
+        attention = key.reshape(b, h * w).softmax(dim=-1).view(b, h, w)  # (B, H, W)
+        pooled = torch.einsum("bchw,bhw->bc", camera_bev, attention.to(camera_bev.dtype))  # (B, C)
+        context = self.value(pooled.view(b, c, 1, 1))  # (B, C, 1, 1)
+        return camera_bev + context

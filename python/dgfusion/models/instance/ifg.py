@@ -44,7 +44,8 @@ class Instances:
 @dataclass
 class IFGOutput:
     """``camera_context``: ``F_C' (B, C_C, H, W)``; the raw head outputs (for the
-    proposal losses); the instances of each sample."""
+    proposal losses; in eval mode only the heatmaps and the shared maps, see
+    :class:`CenterPointHead`); the instances of each sample."""
 
     camera_context: torch.Tensor
     lidar_preds: list[dict[str, torch.Tensor]]
@@ -103,6 +104,11 @@ class InstanceFeatureGenerator(nn.Module):
     ``I_L (N_L, S * C_L)`` and ``I_C (N_C, S * C_C)`` per sample. Proposal boxes
     are detached (the heads learn only from their own losses); the sampled
     features carry gradients into both maps.
+
+    In eval mode the heads skip their dense regression maps (nothing needs them
+    without the proposal losses) and decoding evaluates the regression at the
+    top-k cells only: the same proposals for a sixth of the heads' convolutions
+    (``convs > 1``) or the regression part of the single conv.
     """
 
     def __init__(self, lidar_channels: int, camera_channels: int, cfg: DGFusionConfig, grid: BevGrid) -> None:
@@ -120,8 +126,9 @@ class InstanceFeatureGenerator(nn.Module):
 
     def forward(self, lidar_bev: torch.Tensor, camera_bev: torch.Tensor) -> IFGOutput:
         camera_context = self.context(camera_bev)
-        lidar_preds = self.lidar_head(lidar_bev)
-        camera_preds = self.camera_head(camera_context)
+        dense = self.training  # the proposal losses need the dense regression maps
+        lidar_preds = self.lidar_head(lidar_bev, dense_regression=dense)
+        camera_preds = self.camera_head(camera_context, dense_regression=dense)
         lidar_props = self.lidar_head.decode(lidar_preds, self.gamma)
         camera_props = self.camera_head.decode(camera_preds, self.gamma)
         return IFGOutput(

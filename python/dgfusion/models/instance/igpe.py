@@ -9,6 +9,7 @@ from dgfusion import ops
 from dgfusion.conventions import BevGrid
 from dgfusion.models.instance.dipm import SampleMatches
 from dgfusion.models.instance.ifg import Instances
+from dgfusion.models.instance.pgie import unchanged_map
 
 
 def distance_weights(distances: torch.Tensor) -> torch.Tensor:
@@ -51,9 +52,14 @@ class IGPE(nn.Module):
         channels = lidar_bev.shape[1]
         pairs = [m.l_hip.to(device) for m in matches]
         excited = self.point_excitation(torch.cat([ci.features[p[:, 1]] for ci, p in zip(camera, pairs)]))
+        if excited.shape[0] == 0:
+            return unchanged_map(lidar_bev, excited)
         excited = excited.split([p.shape[0] for p in pairs])
         out = []
         for b, (li, p, e) in enumerate(zip(lidar, pairs, excited)):
+            if p.shape[0] == 0:
+                out.append(lidar_bev[b])
+                continue
             d = torch.linalg.vector_norm(li.features[p[:, 0], :channels] - e, dim=1)
             rc = self.grid.to_cell(li.centres[p[:, 0]])
             out.append(ops.four_neighbour_scatter(lidar_bev[b], rc[:, 0], rc[:, 1], e.to(lidar_bev.dtype), distance_weights(d)))

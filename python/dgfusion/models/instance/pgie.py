@@ -70,6 +70,9 @@ class PGIE(nn.Module):
         """``camera_bev (B, C_C, H, W)``, per-sample instances and matches -> :class:`PGIEOutput`."""
         device = camera_bev.device
         channels = camera_bev.shape[1]
+        if all(len(m.eip) + len(m.c_hip) == 0 for m in matches):
+            squeezed = self.point_squeeze(lidar[0].features[:0])
+            return PGIEOutput(unchanged_map(camera_bev, squeezed), squeezed, camera[0].features[:0, :channels])
         lidar_feats, camera_xy, samples, is_eip, gs, eip_camera = [], [], [], [], [], []
         for b, (li, ci, m) in enumerate(zip(lidar, camera, matches)):
             eip, c_hip = m.eip.to(device), m.c_hip.to(device)
@@ -85,3 +88,9 @@ class PGIE(nn.Module):
         squeezed = self.point_squeeze(torch.cat(lidar_feats))
         enhanced = add_at_cells(camera_bev, torch.cat(samples), torch.cat(camera_xy), torch.cat(gs) * squeezed, self.grid)
         return PGIEOutput(enhanced, squeezed[torch.cat(is_eip)], torch.cat(eip_camera))
+
+
+def unchanged_map(bev: torch.Tensor, empty: torch.Tensor) -> torch.Tensor:
+    """``bev`` when there is nothing to add; with autograd on, ``bev + empty.sum()`` (adds 0) so
+    that the layer that made the empty ``empty`` stays in the graph (DDP sees it used)."""
+    return bev + empty.sum().to(bev.dtype) if torch.is_grad_enabled() else bev
