@@ -111,7 +111,7 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None) -> Path:
     progress.end()
 
     progress.begin(f"evaluate both on val ({len(infos['val'])} samples): devkit, breakdown, recall")
-    evals = {name: _evaluate(configs[name], trained[name], data_root, version, out / "eval" / name, s) for name in MODELS}
+    evals = {name: _evaluate(configs[name], trained[name], data_root, out / "eval" / name, s) for name in MODELS}
     progress.end()
 
     progress.begin("profile both (trained weights, same sample)")
@@ -183,23 +183,13 @@ def _train_both(configs: dict, data_root: Path, work: Path, s: DemoSettings, pro
     return trained
 
 
-def _evaluate(cfg, trained: dict, data_root: Path, version: str, out: Path, s: DemoSettings) -> dict:
-    from dgfusion.engine.evaluate import devkit_split, evaluate
-    from dgfusion.evaluation.breakdown import evaluate_breakdown
-    from dgfusion.evaluation.nuscenes import load_nusc
+def _evaluate(cfg, trained: dict, data_root: Path, out: Path, s: DemoSettings) -> dict:
+    """``dgfusion evaluate --breakdown`` of the trained checkpoint on the val split."""
+    from dgfusion.engine.evaluate import evaluate
 
     summary = evaluate(cfg, trained["checkpoint"], data_root, out_dir=out, eval_set="val", device=s.device,
-                       progress=s.progress)
-    tokens = [r["token"] for r in _load_infos(data_root / "dgfusion_infos_val.pkl")]
-    breakdown = evaluate_breakdown(load_nusc(data_root, version), out / "results_nusc.json",
-                                   devkit_split("val", version), out, sample_tokens=tokens)
-    return {"summary": summary, "breakdown": breakdown, "dir": out}
-
-
-def _load_infos(path: Path) -> list[dict]:
-    from dgfusion.data.infos import load_infos
-
-    return load_infos(path)
+                       progress=s.progress, breakdown=True)
+    return {"summary": summary, "breakdown": json.loads((out / "breakdown.json").read_text()), "dir": out}
 
 
 def _profile(configs: dict, trained: dict, data_root: Path, s: DemoSettings) -> dict:
