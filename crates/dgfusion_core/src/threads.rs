@@ -9,7 +9,10 @@
 //! Fork safety: torch DataLoader workers `fork()` the process, and a rayon pool's
 //! threads do not exist in the child. The pool remembers the process id it was
 //! built in; a child sees another id, leaks the parent's (dead) pool without
-//! touching it and builds a fresh one.
+//! touching it and builds a fresh one. (The state lock is held only for a few
+//! instructions, never while kernels run, so a fork cannot inherit it locked
+//! except in the rare case another thread was inside `set_num_threads` or a
+//! pool build at that instant.)
 
 use std::sync::{Arc, Mutex, MutexGuard};
 
