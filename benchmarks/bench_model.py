@@ -60,16 +60,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 "baseline_ms": models["baseline"]["total_ms"],
                 "dgfusion_ms": models["dgfusion"]["total_ms"],
                 "ratio": result["ratio"],
+                "cpu_ratio": result["cpu_ratio"],
+                "encoder_ratio": result["encoder_ratio"],
                 "goal": f"<= {GOAL_RATIO:.2f}x",
                 "met": result["ratio"] <= GOAL_RATIO,
                 "paper_ratio": PAPER_RATIO,
             })
-    print("\n| load | baseline [ms] | DGFusion [ms] | DGFusion / baseline | goal | paper |")
-    print("|---|---|---|---|---|---|")
+    print("\n| load | baseline [ms] | DGFusion [ms] | DGFusion / baseline | (CPU time) | goal | paper | encoder check |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         mark = "met" if r["met"] else "NOT met"
         print(f"| {r['benchmark']} | {r['baseline_ms']:.1f} | {r['dgfusion_ms']:.1f} | {r['ratio']:.3f}x "
-              f"| {r['goal']} ({mark}) | {r['paper_ratio']:.2f}x |")
+              f"| {r['cpu_ratio']:.3f}x | {r['goal']} ({mark}) | {r['paper_ratio']:.2f}x | {r['encoder_ratio']:.2f} |")
+    print("\nencoder check: the encoders are identical in both models, so their time ratio should be ~1; "
+          "far from 1, other jobs disturbed the run.")
     return rows
 
 

@@ -154,6 +154,7 @@ class ModelProfile:
     total_ms: float
     repeats: int
     counts: dict[str, float] = field(default_factory=dict)
+    cpu_total_ms: float = float("nan")  # process CPU time of the forward (all threads): steadier on a busy machine
 
     def row_ms(self, stages: tuple[str, ...]) -> float | None:
         present = [s for s in stages if s in self.stages_ms]
@@ -183,9 +184,11 @@ def profile_models(models: dict[str, nn.Module], batch, *, repeats: int = 10, wa
                 for name, model in models.items():
                     timer = timers[name]
                     timer.take()
+                    cpu_start = time.process_time()
                     with timer.time("total"):
                         model(batch)
                     stages = timer.take()
+                    stages["cpu_total"] = time.process_time() - cpu_start
                     if i >= warmup:
                         per_run[name].append(stages)
                         counts[name].append(_instance_counts(model))
@@ -206,13 +209,14 @@ def _summarise(name: str, per_run: list[dict[str, float]], counts: list[dict[str
     labels = sorted({k for run in per_run for k in run})
     medians = {k: 1e3 * statistics.median(run.get(k, 0.0) for run in per_run) for k in labels}
     total = medians.pop("total")
+    cpu_total = medians.pop("cpu_total", float("nan"))
     if "enhance" in medians:
         inner = sum(medians.get(k, 0.0) for k in INSTANCE_STAGES)
         medians["enhance_rest"] = max(medians.pop("enhance") - inner, 0.0)
     if "ifg" in medians and any(k in medians for k in IFG_DETAIL):
         medians["ifg_rest"] = max(medians["ifg"] - sum(medians.get(k, 0.0) for k in IFG_DETAIL), 0.0)
     mean_counts = {k: statistics.fmean(c[k] for c in counts) for k in counts[0]} if counts and counts[0] else {}
-    return ModelProfile(name, medians, total, len(per_run), mean_counts)
+    return ModelProfile(name, medians, total, len(per_run), mean_counts, cpu_total)
 
 
 def time_data(dataset, cfg, *, repeats: int = 5, index: int = 0) -> dict[str, float]:
@@ -296,6 +300,7 @@ def profile_pair(
         "gamma": dg_cfg.dgfusion.gamma,
         "models": {k: _profile_dict(p) for k, p in profiles.items()},
         "ratio": ratio,
+        "cpu_ratio": profiles["dgfusion"].cpu_total_ms / profiles["baseline"].cpu_total_ms,
         # Same encoders in both models: this ratio should be close to 1; far from it, the timing was disturbed.
         "encoder_ratio": _encoders(profiles["dgfusion"]) / max(_encoders(profiles["baseline"]), 1e-9),
         "data": data,
@@ -319,6 +324,9 @@ def to_markdown(result: dict) -> str:
             continue
         lines.append(f"| {label} | {_ms(a)} | {_ms(b)} |")
     lines.append(f"| **DGFusion / baseline** | | **{result['ratio']:.2f}x** |")
+    if "cpu_ratio" in result and result["device"] == "CPU":
+        lines.append(f"| CPU time of the forward (all threads) | {base['cpu_total_ms']:.1f} | {dg['cpu_total_ms']:.1f} "
+                     f"({result['cpu_ratio']:.2f}x) |")
     if "encoder_ratio" in result:
         lines += ["", f"Check: the encoders are the same in both models; their time ratio is {result['encoder_ratio']:.2f} "
                   "(far from 1 means other jobs disturbed the timing: rerun with more --repeats)."]
@@ -455,6 +463,7 @@ def _encoders(p: ModelProfile) -> float:
 def _profile_dict(p: ModelProfile) -> dict:
     return {
         "total_ms": p.total_ms,
+        "cpu_total_ms": p.cpu_total_ms,
         "stages_ms": p.stages_ms,
         "rows_ms": {label: p.row_ms(stages) for label, stages in TABLE_ROWS if p.row_ms(stages) is not None},
         "counts": p.counts,
