@@ -117,10 +117,10 @@ def detection_boxes_to_array(boxes: Sequence) -> np.ndarray:
     """
     out = np.zeros((len(boxes), 7), dtype=np.float64)
     for i, box in enumerate(boxes):
-        w, l, h = box.size
+        width, length, height = box.size
         qw, qx, qy, qz = box.rotation
         yaw = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        out[i] = (*box.translation, l, w, h, yaw)
+        out[i] = (*box.translation, length, width, height, yaw)
     return out
 
 

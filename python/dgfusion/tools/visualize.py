@@ -221,9 +221,9 @@ def pair_segments(matches) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
     for kind in ("eip", "c_hip", "l_hip"):
         rows = _np(getattr(matches, kind)).astype(np.int64).reshape(-1, 2)
         if kind == "c_hip":  # rows [camera, lidar]
-            out[kind] = [(lidar_xy[l], camera_xy[c]) for c, l in rows]
+            out[kind] = [(lidar_xy[li], camera_xy[ci]) for ci, li in rows]
         else:  # rows [lidar, camera]
-            out[kind] = [(lidar_xy[l], camera_xy[c]) for l, c in rows]
+            out[kind] = [(lidar_xy[li], camera_xy[ci]) for li, ci in rows]
     return out
 
 
