@@ -107,8 +107,8 @@ def has_hardness(nusc) -> bool:
     return any("dgfusion_hardness" in ann for ann in nusc.sample_annotation)
 
 
-def filter_eval_boxes(boxes, keep: Callable) -> "EvalBoxes":  # noqa: F821 (devkit type)
-    """A new ``EvalBoxes`` with the boxes for which ``keep(box)`` holds; every sample token stays."""
+def select_boxes(boxes, keep: Callable):
+    """A new devkit ``EvalBoxes`` with the boxes for which ``keep(box)`` holds; every sample token stays."""
     from nuscenes.eval.common.data_classes import EvalBoxes
 
     out = EvalBoxes()
@@ -166,8 +166,8 @@ def box_volume(box) -> float:
 def mask_subset(gt_boxes, pred_boxes, subset: Subset, lookup: AnnotationLookup | None = None):
     """``(gt, pred)`` filtered as ``subset.mask`` says; the unmasked side is returned as is."""
     keep = subset_predicate(subset, lookup)
-    gt = filter_eval_boxes(gt_boxes, keep) if subset.mask in ("gt", "both") else gt_boxes
-    pred = filter_eval_boxes(pred_boxes, keep) if subset.mask in ("pred", "both") else pred_boxes
+    gt = select_boxes(gt_boxes, keep) if subset.mask in ("gt", "both") else gt_boxes
+    pred = select_boxes(pred_boxes, keep) if subset.mask in ("pred", "both") else pred_boxes
     return gt, pred
 
 
