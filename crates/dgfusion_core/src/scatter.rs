@@ -227,7 +227,7 @@ fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features
         }
     }
     // Pass 2: each band owns its rows of every output plane.
-    let mut out = vec![T::default(); bev.len()];
+    let mut out = huge_page_zeros::<T>(bev.len());
     let mut band_planes: Vec<Vec<&mut [T]>> = (0..bands).map(|_| Vec::with_capacity(c)).collect();
     for plane in out.chunks_mut(hw) {
         let mut rest = plane;
