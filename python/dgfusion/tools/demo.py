@@ -138,7 +138,7 @@ def _demo_config(cfg, s: DemoSettings):
 
     return merge(cfg, {"train": {
         "max_steps": s.steps, "batch_size": s.batch_size, "lr": s.lr, "warmup_steps": s.warmup_steps,
-        "seed": s.seed, "log_interval": max(1, min(5, s.steps // 4)),
+        "seed": s.seed, "log_interval": 1,
     }, "data": {"num_workers": 0}})
 
 
@@ -211,7 +211,7 @@ def _pictures(configs: dict, trained: dict, data_root: Path, out: Path, s: DemoS
     from dgfusion.tools.visualize import draw_curves, visualize_sample
 
     pictures = {"curves": draw_curves(out / "curves.png", {LABELS[n]: trained[n]["work_dir"] for n in MODELS},
-                                      title=f"training, {s.steps} steps")}
+                                      title=f"training, {trained[MODELS[0]]['steps']} steps")}
     for name in MODELS:
         for path in visualize_sample(configs[name], trained[name]["checkpoint"], data_root, out,
                                      split="val", index=0, score_threshold=0.1, device=s.device, prefix=f"{name}_"):
