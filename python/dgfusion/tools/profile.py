@@ -274,8 +274,8 @@ def profile_pair(
     """Profiles DGFusion (``cfg``, or ``cfg`` + default DGFusion settings) and its baseline on
     ``dataset[index]``; returns the JSON-ready result (see :func:`to_markdown`).
 
-    ``checkpoint`` loads into DGFusion, and its shared weights (encoders, fuser,
-    backbone, head) into the baseline. ``models`` may pass already built (trained)
+    ``checkpoint`` (of either model) loads into the model it was trained as, and its
+    shared weights (encoders, fuser, backbone, head) into the other. ``models`` may pass already built (trained)
     ``{"dgfusion": ..., "baseline": ...}`` instead.
     """
     from dgfusion.structures import collate
@@ -283,7 +283,7 @@ def profile_pair(
     dg_cfg, base_cfg = dgfusion_config(cfg), baseline_config(cfg)
     models = dict(models or {})
     if not models:
-        models = {"dgfusion": _build(dg_cfg, checkpoint, strict=True), "baseline": _build(base_cfg, checkpoint, strict=False)}
+        models = _build_pair(dg_cfg, base_cfg, checkpoint)
     batch = collate([dataset[index]]).to(device)
     models = {key: models[key].to(device) for key in ("baseline", "dgfusion")}
     profiles = profile_models(models, batch, repeats=repeats, warmup=warmup)
@@ -363,7 +363,7 @@ def write_profile(result: dict, out_dir: str | Path) -> tuple[Path, Path]:
 def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("config", help="named config or YAML (DGFusion; its baseline is profiled alongside)")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    parser.add_argument("--checkpoint", help="weights for DGFusion (shared weights also go to the baseline)")
+    parser.add_argument("--checkpoint", help="weights of DGFusion or of the baseline (shared weights go to both)")
     parser.add_argument("--repeats", type=int, default=10, help="timed forwards (median; default 10)")
     parser.add_argument("--warmup", type=int, default=3, help="untimed forwards first (default 3)")
     parser.add_argument("--data-root", help="nuScenes-format data (default: a tiny synthetic dataset in a temp dir)")
@@ -426,20 +426,27 @@ def _image_size(cfg) -> tuple[int, int]:
     return (2 * h, 2 * w)
 
 
-def _build(cfg, checkpoint, strict: bool) -> nn.Module:
+def _build_pair(dg_cfg, base_cfg, checkpoint) -> dict[str, nn.Module]:
+    """Both detectors; ``checkpoint`` loads fully (checked) into the one it was trained as, and
+    its shared weights (encoders, fuser, backbone, head) into the other."""
     from dgfusion.models import build_detector
 
-    model = build_detector(cfg)
+    models = {"dgfusion": build_detector(dg_cfg), "baseline": build_detector(base_cfg)}
     if checkpoint:
-        from dgfusion.engine.checkpoint import load_checkpoint, load_model_weights
+        from dgfusion.engine.checkpoint import check_compatible, load_checkpoint
 
-        if strict:
-            load_model_weights(model, checkpoint, cfg.name)
-        else:
-            own = model.state_dict()
-            shared = {k: v for k, v in load_checkpoint(checkpoint)["model"].items() if k in own and own[k].shape == v.shape}
-            model.load_state_dict(shared, strict=False)
-    return model.eval()
+        ckpt = load_checkpoint(checkpoint)
+        extra = set(models["dgfusion"].state_dict()) - set(models["baseline"].state_dict())
+        own = "dgfusion" if extra & set(ckpt["model"]) else "baseline"
+        cfgs = {"dgfusion": dg_cfg, "baseline": base_cfg}
+        check_compatible(ckpt, models[own], cfgs[own].name, source=f"checkpoint {checkpoint}")
+        for key, model in models.items():
+            state = model.state_dict()
+            shared = {k: v for k, v in ckpt["model"].items() if k in state and state[k].shape == v.shape}
+            model.load_state_dict(shared, strict=key == own)
+        if own == "baseline":
+            print("profile: a baseline checkpoint; DGFusion's instance modules keep random weights", flush=True)
+    return {k: m.eval() for k, m in models.items()}
 
 
 def _instance_counts(model) -> dict[str, float]:
