@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch import nn
 
@@ -93,7 +94,24 @@ def test_timer_wraps_and_restores():
 
 
 def test_profile_model_rejects_bad_counts():
-    import pytest
-
     with pytest.raises(ValueError, match="repeats"):
         profile_model(_Toy(), None, repeats=0)
+
+
+def test_checkpoint_of_either_model_loads_into_both(tmp_path):
+    from dgfusion.engine.checkpoint import save_checkpoint
+    from dgfusion.models import build_detector
+    from dgfusion.tools.profile import _build_pair, baseline_config
+
+    torch.manual_seed(1)
+    dg_cfg = _tiny_config()
+    base_cfg = baseline_config(dg_cfg)
+    trained = build_detector(base_cfg)
+    path = save_checkpoint({"model": trained.state_dict(), "config_name": base_cfg.name}, tmp_path / "base.pth")
+    models = _build_pair(dg_cfg, base_cfg, path)
+    for key, value in trained.state_dict().items():
+        assert torch.equal(models["baseline"].state_dict()[key], value), key
+        assert torch.equal(models["dgfusion"].state_dict()[key], value), key  # shared weights
+    bad = save_checkpoint({"model": {"head.nonsense": torch.zeros(1)}}, tmp_path / "bad.pth")
+    with pytest.raises(ValueError, match="does not match"):
+        _build_pair(dg_cfg, base_cfg, bad)
