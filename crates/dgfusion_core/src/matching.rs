@@ -255,19 +255,33 @@ fn most_similar_with(features: &[f32], width: usize, queries: &[usize], refs: &[
     assert!(!refs.is_empty(), "most_similar needs at least one reference row");
     let (nq, nr) = (queries.len(), refs.len());
     let mut out = vec![(0usize, f32::NAN); nq];
-    if nq == 0 {
+    if nq == 0 || width == 0 {
+        // Zero-width features: every dot product is 0, so the first reference wins.
+        out.fill((0, 0.0));
         return out;
     }
     // Zero padding of rows and width adds exact zeros, so it does not change the sums.
+    // Rows are used in place when the width is already a multiple of the lanes.
     let pw = width.div_ceil(LANES).max(1) * LANES;
-    let q = pack(features, width, queries, TILE_Q, pw);
-    let r = pack(features, width, refs, TILE_R, pw);
+    let padded;
+    let src: &[f32] = if pw == width {
+        features
+    } else {
+        padded = pad_rows(features, width, pw);
+        &padded
+    };
+    let zeros = vec![0.0f32; pw];
+    let rows_of = |idx: &[usize], tile: usize| -> Vec<&[f32]> {
+        let pad = idx.len().div_ceil(tile) * tile - idx.len();
+        idx.iter().map(|&i| &src[i * pw..(i + 1) * pw]).chain(std::iter::repeat_n(&zeros[..], pad)).collect()
+    };
+    let (q, r) = (rows_of(queries, TILE_Q), rows_of(refs, TILE_R));
     let kernel = tile_kernel();
     let work = |(qb, best): (usize, &mut [(usize, f32)])| {
-        let qs = &q[qb * TILE_Q * pw..(qb + 1) * TILE_Q * pw];
+        let qs: &[&[f32]; TILE_Q] = q[qb * TILE_Q..(qb + 1) * TILE_Q].try_into().unwrap();
         let mut tile = [[0.0f32; TILE_R]; TILE_Q];
         for rb in 0..nr.div_ceil(TILE_R) {
-            kernel(qs, &r[rb * TILE_R * pw..(rb + 1) * TILE_R * pw], pw, &mut tile);
+            kernel(qs, r[rb * TILE_R..(rb + 1) * TILE_R].try_into().unwrap(), pw, &mut tile);
             for (b, row) in best.iter_mut().zip(&tile) {
                 for (ri, &v) in row.iter().enumerate().take(nr - rb * TILE_R) {
                     // Visiting t in increasing order, `>` keeps the first maximum.
@@ -314,17 +328,16 @@ fn reduce_lanes(x: &[f32; LANES]) -> f32 {
     s2[0] + s2[1]
 }
 
-/// Copies `rows` of `features` into a zero-padded `(ceil(len/tile)*tile, padded_width)` block.
-fn pack(features: &[f32], width: usize, rows: &[usize], tile: usize, padded_width: usize) -> Vec<f32> {
-    let n = rows.len().div_ceil(tile) * tile;
-    let mut out = vec![0.0f32; n * padded_width];
-    for (dst, &r) in out.chunks_exact_mut(padded_width).zip(rows) {
-        dst[..width].copy_from_slice(&features[r * width..(r + 1) * width]);
+/// `features` `(n, width)` copied into `(n, padded_width)` rows with zeros on the right.
+fn pad_rows(features: &[f32], width: usize, padded_width: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; features.len() / width.max(1) * padded_width];
+    for (dst, src) in out.chunks_exact_mut(padded_width).zip(features.chunks_exact(width.max(1))) {
+        dst[..width].copy_from_slice(&src[..width]);
     }
     out
 }
 
-type TileKernel = fn(&[f32], &[f32], usize, &mut [[f32; TILE_R]; TILE_Q]);
+type TileKernel = fn(&[&[f32]; TILE_Q], &[&[f32]; TILE_R], usize, &mut [[f32; TILE_R]; TILE_Q]);
 
 /// The fastest tile kernel this CPU runs; all give identical results.
 fn tile_kernel() -> TileKernel {
@@ -346,16 +359,16 @@ fn tile_kernel() -> TileKernel {
 /// reference vectors loaded once per step (LLVM otherwise re-loads them per query row).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn tile_avx512(q: &[f32], r: &[f32], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
+unsafe fn tile_avx512(q: &[&[f32]; TILE_Q], r: &[&[f32]; TILE_R], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
     use std::arch::x86_64::*;
-    assert!(q.len() >= TILE_Q * pw && r.len() >= TILE_R * pw && pw % LANES == 0);
-    let (qp, rp) = (q.as_ptr(), r.as_ptr());
+    assert!(q.iter().chain(r).all(|row| row.len() == pw) && pw % LANES == 0);
+    let (qp, rp): ([*const f32; TILE_Q], [*const f32; TILE_R]) = (q.map(<[f32]>::as_ptr), r.map(<[f32]>::as_ptr));
     // Flat accumulators with constant indices after unrolling, so they all stay in registers.
     let mut acc = [_mm512_setzero_ps(); TILE_Q * TILE_R];
     for d in (0..pw).step_by(LANES) {
-        // SAFETY: every offset `row * pw + d + 15` is below the lengths asserted above.
-        let rv: [__m512; TILE_R] = std::array::from_fn(|ri| unsafe { _mm512_loadu_ps(rp.add(ri * pw + d)) });
-        let qv: [__m512; TILE_Q] = std::array::from_fn(|qi| unsafe { _mm512_loadu_ps(qp.add(qi * pw + d)) });
+        // SAFETY: `d + 15 < pw`, the length of every row asserted above.
+        let rv: [__m512; TILE_R] = std::array::from_fn(|ri| unsafe { _mm512_loadu_ps(rp[ri].add(d)) });
+        let qv: [__m512; TILE_Q] = std::array::from_fn(|qi| unsafe { _mm512_loadu_ps(qp[qi].add(d)) });
         for qi in 0..TILE_Q {
             for ri in 0..TILE_R {
                 acc[qi * TILE_R + ri] = _mm512_fmadd_ps(qv[qi], rv[ri], acc[qi * TILE_R + ri]);
@@ -375,20 +388,18 @@ unsafe fn tile_avx512(q: &[f32], r: &[f32], pw: usize, out: &mut [[f32; TILE_R];
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn tile_avx2(q: &[f32], r: &[f32], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
+unsafe fn tile_avx2(q: &[&[f32]; TILE_Q], r: &[&[f32]; TILE_R], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
     tile_generic(q, r, pw, out)
 }
 
 /// Dot products of `TILE_Q` packed query rows with `TILE_R` packed reference rows
 /// (`pw` a multiple of [`LANES`]), kept in `TILE_Q * TILE_R` lane accumulators.
 #[inline(always)]
-fn tile_generic(q: &[f32], r: &[f32], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
+fn tile_generic(q: &[&[f32]; TILE_Q], r: &[&[f32]; TILE_R], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
     let steps = pw / LANES;
     // Rows as `steps` lane vectors each, so the loop below indexes without bounds checks.
-    let (qv, _) = q[..TILE_Q * pw].as_chunks::<LANES>();
-    let (rv, _) = r[..TILE_R * pw].as_chunks::<LANES>();
-    let qs: [&[[f32; LANES]]; TILE_Q] = std::array::from_fn(|i| &qv[i * steps..(i + 1) * steps]);
-    let rs: [&[[f32; LANES]]; TILE_R] = std::array::from_fn(|i| &rv[i * steps..(i + 1) * steps]);
+    let qs: [&[[f32; LANES]]; TILE_Q] = q.map(|row| &row.as_chunks::<LANES>().0[..steps]);
+    let rs: [&[[f32; LANES]]; TILE_R] = r.map(|row| &row.as_chunks::<LANES>().0[..steps]);
     let mut acc = [[[0.0f32; LANES]; TILE_R]; TILE_Q];
     for d in 0..steps {
         for qi in 0..TILE_Q {
@@ -489,6 +500,10 @@ mod tests {
         assert!(e(run(&b, &b, &[1.0], &[1.0], 1, &[0], &[0], f32::NAN, Grouping::Cbgs)).starts_with("iou_threshold:"));
         let nan_box = [bx(f32::INFINITY, 0.0, 1.0, 1.0, 0.0)];
         assert!(e(run(&nan_box, &b, &[1.0], &[1.0], 1, &[0], &[0], 0.7, Grouping::Cbgs)).starts_with("lidar_boxes:"));
+        // Zero-width features: all dot products 0, the first EIP instance wins.
+        let two = [bx(0.0, 0.0, 1.0, 1.0, 0.0), bx(9.0, 0.0, 1.0, 1.0, 0.0)];
+        let m = run(&two, &two[..1], &[], &[], 0, &[0, 0], &[0], 0.7, Grouping::Cbgs).unwrap();
+        assert_eq!((m.eip, m.l_hip, m.l_hip_similarity), (vec![[0, 0]], vec![[1, 0]], vec![0.0]));
         let m = run(&[], &[], &[], &[], 3, &[], &[], 0.7, Grouping::Cbgs).unwrap();
         assert_eq!(m, Matches::default());
     }
@@ -533,12 +548,20 @@ mod tests {
         assert_eq!(got[5].0, 3, "query 6 ties refs 8 (t = 3) and 6 (t = 4)");
         // The portable kernel gives the same bits as the detected one.
         let pw = width.div_ceil(LANES) * LANES;
-        let q = pack(&features, width, &queries[..4], TILE_Q, pw);
-        let r = pack(&features, width, &refs[..4], TILE_R, pw);
+        let padded = pad_rows(&features, width, pw);
+        let row_p = |i: usize| &padded[i * pw..(i + 1) * pw];
+        let (q, r): ([&[f32]; TILE_Q], [&[f32]; TILE_R]) = (std::array::from_fn(|i| row_p(queries[i])), std::array::from_fn(|i| row_p(refs[i])));
         let (mut a, mut b) = ([[0.0; TILE_R]; TILE_Q], [[0.0; TILE_R]; TILE_Q]);
         tile_generic(&q, &r, pw, &mut a);
         tile_kernel()(&q, &r, pw, &mut b);
         assert_eq!(a, b);
+        // A width that needs no padding takes the rows in place: the same values.
+        let wide: Vec<f32> = (0..n * 32).map(|i| ((i * 31 % 17) as f32 - 8.0) / 3.0).collect();
+        for (&qq, &(t, v)) in queries.iter().zip(&most_similar_with(&wide, 32, &queries, &refs, false)) {
+            let dots: Vec<f32> = refs.iter().map(|&rr| dot_lanes(&wide[qq * 32..(qq + 1) * 32], &wide[rr * 32..(rr + 1) * 32])).collect();
+            assert_eq!(v.to_bits(), dots[t].to_bits());
+            assert!(dots[..t].iter().all(|&d| d < v) && dots.iter().all(|&d| d <= v));
+        }
     }
 
     fn scene() -> impl Strategy<Value = (Vec<Box3d>, Vec<Box3d>, Vec<f32>, Vec<f32>, Vec<i64>, Vec<i64>)> {
