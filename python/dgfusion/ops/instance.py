@@ -158,7 +158,7 @@ def _numpy_args(*tensors: torch.Tensor, dtype: torch.dtype) -> list[np.ndarray]:
 
 
 def _f64(t: torch.Tensor) -> np.ndarray:
-    return t.detach().to(torch.float64).contiguous().numpy()
+    return t.detach().to("cpu", torch.float64).contiguous().numpy()
 
 
 def scatter_with_plan(bev: torch.Tensor, plan: torch.Tensor, features: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
