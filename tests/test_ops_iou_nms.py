@@ -275,6 +275,18 @@ def test_bad_input_names_the_argument(call, error, name):
         call()
 
 
+def test_unallocatable_matrix_is_an_error_not_an_abort():
+    try:
+        heuristic = open("/proc/sys/vm/overcommit_memory").read().strip() == "0"
+    except OSError:
+        heuristic = False
+    if not heuristic:
+        pytest.skip("needs Linux heuristic overcommit to refuse huge buffers")
+    boxes = np.zeros((200_000, 7), np.float32)  # a 160 GB matrix
+    with pytest.raises(ValueError, match="boxes_b"):
+        boxes_iou_bev(boxes, boxes)
+
+
 def test_non_finite_boxes_do_not_crash():
     boxes = detection_like(20, 13)
     boxes[3, 0] = np.nan

@@ -214,6 +214,23 @@ def test_bad_input_names_the_argument(kwargs, error, name):
             dynamic_voxelize(args["points"], args["voxel_size"], args["point_cloud_range"])
 
 
+def heuristic_overcommit() -> bool:
+    """Linux refuses single allocations beyond RAM + swap only in overcommit mode 0."""
+    try:
+        return open("/proc/sys/vm/overcommit_memory").read().strip() == "0"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not heuristic_overcommit(), reason="needs Linux heuristic overcommit to refuse huge buffers")
+def test_unallocatable_output_is_an_error_not_an_abort():
+    with pytest.raises(ValueError, match="max_points_per_voxel"):
+        voxelize(np.zeros((4, 4), np.float32), VOXEL, RANGE, 10**12, 10)
+    # A large slot count that fits works: only min(P, N) slots are tracked per voxel.
+    voxels, _, num = voxelize(np.zeros((4, 4), np.float32), VOXEL, RANGE, 1000, 10)
+    assert voxels.shape == (1, 1000, 4) and num.tolist() == [4]
+
+
 def test_thread_count_validation():
     with pytest.raises(ValueError, match="n"):
         set_num_threads(0)

@@ -9,6 +9,7 @@
 use rayon::prelude::*;
 
 use crate::boxes::Box3d;
+use crate::error::{Error, Result};
 use crate::threads;
 
 type Point = [f64; 2];
@@ -196,11 +197,11 @@ pub fn prepare(boxes: &[Box3d]) -> Vec<BevRect> {
 /// A sweep along x: the columns sorted by `x_min` are scanned from
 /// `x_min(a) - widest(b)` to `x_max(a)` only; boxes with non-finite bounds overlap
 /// nothing and are left out.
-fn matrix(ra: &[BevRect], rb: &[BevRect], f: impl Fn(usize, usize) -> f32 + Sync) -> Vec<f32> {
+fn matrix(ra: &[BevRect], rb: &[BevRect], f: impl Fn(usize, usize) -> f32 + Sync) -> Result<Vec<f32>> {
     let (n, m) = (ra.len(), rb.len());
-    let mut out = vec![0.0f32; n * m];
+    let mut out = zeroed_matrix(n, m)?;
     if m == 0 {
-        return out;
+        return Ok(out);
     }
     let finite = |r: &BevRect| r.aabb.iter().all(|v| v.is_finite());
     let mut order: Vec<usize> = (0..m).filter(|&j| finite(&rb[j])).collect();
@@ -223,25 +224,47 @@ fn matrix(ra: &[BevRect], rb: &[BevRect], f: impl Fn(usize, usize) -> f32 + Sync
             }
         })
     });
-    out
+    Ok(out)
 }
 
-/// Rotated BEV IoU of every pair, row-major `(a.len(), b.len())`.
-pub fn iou_bev_matrix(a: &[Box3d], b: &[Box3d]) -> Vec<f32> {
+/// A zeroed `(n, m)` matrix, or an error (naming `boxes_b`) when it cannot be allocated.
+fn zeroed_matrix(n: usize, m: usize) -> Result<Vec<f32>> {
+    let too_large = || Error::invalid("boxes_b", format!("a {n} x {m} IoU matrix does not fit in memory"));
+    let len = n.checked_mul(m).ok_or_else(too_large)?;
+    let mut out = Vec::new();
+    out.try_reserve_exact(len).map_err(|_| too_large())?;
+    out.resize(len, 0.0);
+    Ok(out)
+}
+
+/// Rotated BEV IoU of every pair, row-major `(a.len(), b.len())`; an error when
+/// the matrix cannot be allocated.
+pub fn try_iou_bev_matrix(a: &[Box3d], b: &[Box3d]) -> Result<Vec<f32>> {
     let (ra, rb) = (prepare(a), prepare(b));
     matrix(&ra, &rb, |i, j| iou_rect(&ra[i], &rb[j]))
 }
 
-/// 3D IoU of every pair, row-major `(a.len(), b.len())`.
-pub fn iou_3d_matrix(a: &[Box3d], b: &[Box3d]) -> Vec<f32> {
+/// 3D IoU of every pair, row-major `(a.len(), b.len())`; an error when the matrix
+/// cannot be allocated.
+pub fn try_iou_3d_matrix(a: &[Box3d], b: &[Box3d]) -> Result<Vec<f32>> {
     let (ra, rb) = (prepare(a), prepare(b));
     matrix(&ra, &rb, |i, j| iou_3d_prepared(&a[i], &ra[i], &b[j], &rb[j]))
 }
 
+/// [`try_iou_bev_matrix`] for sizes known to fit (panics otherwise).
+pub fn iou_bev_matrix(a: &[Box3d], b: &[Box3d]) -> Vec<f32> {
+    try_iou_bev_matrix(a, b).expect("IoU matrix too large")
+}
+
+/// [`try_iou_3d_matrix`] for sizes known to fit (panics otherwise).
+pub fn iou_3d_matrix(a: &[Box3d], b: &[Box3d]) -> Vec<f32> {
+    try_iou_3d_matrix(a, b).expect("IoU matrix too large")
+}
+
 /// Rotated BEV IoU of the pairs `(a[i], b[i])`; the lengths must match.
-pub fn iou_bev_aligned(a: &[Box3d], b: &[Box3d]) -> crate::Result<Vec<f32>> {
+pub fn iou_bev_aligned(a: &[Box3d], b: &[Box3d]) -> Result<Vec<f32>> {
     if a.len() != b.len() {
-        return Err(crate::Error::invalid(
+        return Err(Error::invalid(
             "boxes_b",
             format!("expected as many boxes as boxes_a ({}), got {}", a.len(), b.len()),
         ));

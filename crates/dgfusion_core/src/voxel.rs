@@ -235,8 +235,12 @@ impl CellMap for WideMap {
 /// An empty vector with room for `len` values. On Linux, large buffers ask for
 /// transparent huge pages: first-touch page faults on 4 KiB pages cost more than
 /// writing the voxels themselves (6000 faults for a 24 MB buffer).
-fn buffer<T>(len: usize) -> Vec<T> {
-    let v: Vec<T> = Vec::with_capacity(len);
+///
+/// `argument` is named in the error when the buffer cannot be allocated.
+fn buffer<T>(len: usize, argument: &'static str) -> Result<Vec<T>> {
+    let mut v: Vec<T> = Vec::new();
+    v.try_reserve_exact(len)
+        .map_err(|_| Error::invalid(argument, format!("a buffer of {len} values does not fit in memory")))?;
     #[cfg(target_os = "linux")]
     {
         const HUGE: usize = 2 << 20;
@@ -251,7 +255,7 @@ fn buffer<T>(len: usize) -> Vec<T> {
             }
         }
     }
-    v
+    Ok(v)
 }
 
 /// Per voxel, in order of first point, a record `[count, point index x max_points]`
@@ -265,11 +269,13 @@ struct Assignment {
 const PREFETCH_DISTANCE: usize = 16;
 
 /// The sequential pass: input order defines voxel ids and slot order.
-fn assign<M: CellMap>(keys: &[u64], max_points: usize, max_voxels: usize) -> Assignment {
+fn assign<M: CellMap>(keys: &[u64], max_points: usize, max_voxels: usize) -> Result<Assignment> {
     let stride = 1 + max_points;
     let mut map = M::with_capacity(max_voxels);
     let mut num_voxels = 0usize;
-    let mut records: Vec<u32> = buffer(max_voxels * stride);
+    // Room for every voxel that may open, so the loop never reallocates.
+    let room = max_voxels.checked_mul(stride).ok_or_else(|| Error::invalid("max_points_per_voxel", "too large"))?;
+    let mut records: Vec<u32> = buffer(room, "max_points_per_voxel")?;
     let (mut last_key, mut last_voxel) = (DROPPED, 0usize);
     for (i, &key) in keys.iter().enumerate() {
         if let Some(&ahead) = keys.get(i + PREFETCH_DISTANCE) {
@@ -300,7 +306,7 @@ fn assign<M: CellMap>(keys: &[u64], max_points: usize, max_voxels: usize) -> Ass
             record[0] += 1;
         }
     }
-    Assignment { num_voxels, records }
+    Ok(Assignment { num_voxels, records })
 }
 
 fn check_points(points: &[f32], num_features: usize) -> Result<usize> {
@@ -318,9 +324,9 @@ fn check_points(points: &[f32], num_features: usize) -> Result<usize> {
 }
 
 /// Linear cell index of every point (parallel; [`DROPPED`] for dropped points).
-fn cell_keys(points: &[f32], num_features: usize, grid: &VoxelGrid) -> Vec<u64> {
+fn cell_keys(points: &[f32], num_features: usize, grid: &VoxelGrid) -> Result<Vec<u64>> {
     let n = points.len() / num_features;
-    let mut keys: Vec<u64> = buffer(n);
+    let mut keys: Vec<u64> = buffer(n, "points")?;
     keys.resize(n, 0);
     keys.par_chunks_mut(4096).zip(points.par_chunks(4096 * num_features)).for_each(|(k, p)| {
         // Blocks of 8 points, axis by axis, so the divisions vectorise.
@@ -347,7 +353,7 @@ fn cell_keys(points: &[f32], num_features: usize, grid: &VoxelGrid) -> Vec<u64> 
             *key = grid.key(row);
         }
     });
-    keys
+    Ok(keys)
 }
 
 /// Hard voxelisation of `points` (row-major `(N, num_features)`, x y z first).
@@ -358,23 +364,26 @@ pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_point
     if max_points == 0 {
         return Err(Error::invalid("max_points_per_voxel", "expected a value >= 1, got 0"));
     }
-    let max_voxels = max_voxels.min(n); // never more voxels than points
+    // Never more voxels than points, nor more points in a voxel than points.
+    let max_voxels = max_voxels.min(n);
+    let slots = max_points.min(n.max(1));
     threads::install(|| {
-        let keys = cell_keys(points, num_features, grid);
+        let keys = cell_keys(points, num_features, grid)?;
         let Assignment { num_voxels: m, records } = if grid.cells() < EMPTY >> 32 {
-            assign::<PackedMap>(&keys, max_points, max_voxels)
+            assign::<PackedMap>(&keys, slots, max_voxels)?
         } else {
-            assign::<WideMap>(&keys, max_points, max_voxels)
+            assign::<WideMap>(&keys, slots, max_voxels)?
         };
         // Parallel fill: each voxel writes its points, zeros and cell (every value
         // written once; no separate zeroing pass).
-        let stride = max_points * num_features;
-        let mut voxels: Vec<f32> = buffer(m * stride);
+        let too_large = || Error::invalid("max_points_per_voxel", "the voxel buffer does not fit in memory");
+        let stride = max_points.checked_mul(num_features).ok_or_else(too_large)?;
+        let mut voxels: Vec<f32> = buffer(m.checked_mul(stride).ok_or_else(too_large)?, "max_points_per_voxel")?;
         let mut coords = vec![0i32; m * 3];
         voxels.spare_capacity_mut()[..m * stride]
             .par_chunks_mut(stride)
             .zip(coords.par_chunks_mut(3))
-            .zip(records.par_chunks(1 + max_points))
+            .zip(records.par_chunks(1 + slots))
             .for_each(|((dst, cell), record)| {
                 let c = record[0] as usize;
                 let (filled, empty) = dst.split_at_mut(c * num_features);
@@ -393,7 +402,7 @@ pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_point
             });
         // SAFETY: the loop above wrote all m * stride values.
         unsafe { voxels.set_len(m * stride) };
-        let num_points = records.chunks_exact(1 + max_points).map(|r| r[0] as i32).collect();
+        let num_points = records.chunks_exact(1 + slots).map(|r| r[0] as i32).collect();
         Ok(Voxels { voxels, coords, num_points })
     })
 }

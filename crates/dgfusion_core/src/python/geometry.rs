@@ -56,24 +56,24 @@ fn pairwise<'py>(
     py: Python<'py>,
     boxes_a: &PyReadonlyArray2<'py, f32>,
     boxes_b: &PyReadonlyArray2<'py, f32>,
-    kernel: fn(&[crate::boxes::Box3d], &[crate::boxes::Box3d]) -> Vec<f32>,
+    kernel: fn(&[crate::boxes::Box3d], &[crate::boxes::Box3d]) -> crate::Result<Vec<f32>>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let (n, ca, da) = rows(boxes_a)?;
     let (m, cb, db) = rows(boxes_b)?;
     let a = boxes_from_rows("boxes_a", da, ca)?;
     let b = boxes_from_rows("boxes_b", db, cb)?;
-    let out = py.detach(|| kernel(&a, &b));
+    let out = py.detach(|| kernel(&a, &b))?;
     Ok(PyArray1::from_vec(py, out).reshape([n, m])?.into_any())
 }
 
 #[pyfunction]
 fn boxes_iou_bev<'py>(py: Python<'py>, boxes_a: PyReadonlyArray2<'py, f32>, boxes_b: PyReadonlyArray2<'py, f32>) -> PyResult<Bound<'py, PyAny>> {
-    pairwise(py, &boxes_a, &boxes_b, iou::iou_bev_matrix)
+    pairwise(py, &boxes_a, &boxes_b, iou::try_iou_bev_matrix)
 }
 
 #[pyfunction]
 fn boxes_iou_3d<'py>(py: Python<'py>, boxes_a: PyReadonlyArray2<'py, f32>, boxes_b: PyReadonlyArray2<'py, f32>) -> PyResult<Bound<'py, PyAny>> {
-    pairwise(py, &boxes_a, &boxes_b, iou::iou_3d_matrix)
+    pairwise(py, &boxes_a, &boxes_b, iou::try_iou_3d_matrix)
 }
 
 #[pyfunction]
