@@ -15,6 +15,7 @@ centre in (col, row), ``height (1)`` z of the box centre, ``dim (3)`` log of
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -106,9 +107,11 @@ def draw_gaussians(
     )
 
 
-def _conv_bn_relu(in_channels: int, out_channels: int) -> nn.Sequential:
+def _conv_bn_relu(in_channels: int, out_channels: int, kernel: int = 3) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(in_channels, out_channels, 3, padding=1, bias=False), nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True)
+        nn.Conv2d(in_channels, out_channels, kernel, padding=kernel // 2, bias=False),
+        nn.BatchNorm2d(out_channels),
+        nn.ReLU(inplace=True),
     )
 
 
@@ -148,12 +151,6 @@ class _TaskHead(nn.Module):
         """The stacked outputs ``(B, n_cls + 10, H, W)`` of the merged conv as named maps."""
         parts = merged.split([n for _, n in self.outputs], dim=1)
         return {name: part for (name, _), part in zip(self.outputs, parts)}
-
-    def heatmap(self, x: torch.Tensor) -> torch.Tensor:
-        """Only the heatmap logits ``(B, n_cls, H, W)``."""
-        if self.merged is not None:
-            return F.conv2d(x, self.merged.weight[: self.num_classes], self.merged.bias[: self.num_classes], padding=1)
-        return self.branches["heatmap"](x)
 
     def regression_layers(self) -> list[_Layer]:
         """The regression branches as a plan of convs, one per layer, all five branches in it.
@@ -213,7 +210,8 @@ class CenterPointHead(nn.Module):
         self.register_buffer("code_weights", torch.tensor(cfg.code_weights, dtype=torch.float32), persistent=False)
         # Decoding runs all tasks at once on a (task, class slot) layout padded to the
         # largest task: ``task_channels`` indexes the concatenated heatmap channels (the
-        # extra index ``num_channels`` is a -inf filler), ``task_label_table`` the labels.
+        # index ``sum(sizes)`` past the last one marks a padded slot), ``task_label_table``
+        # gives the labels (-1 for padded slots).
         sizes = [len(labels) for labels in self.task_labels]
         slots = max(sizes)
         offsets = [sum(sizes[:t]) for t in range(len(sizes))]
@@ -222,14 +220,13 @@ class CenterPointHead(nn.Module):
         self.register_buffer("task_channels", torch.tensor(channels, dtype=torch.int64), persistent=False)
         self.register_buffer("task_label_table", torch.tensor(table, dtype=torch.int64), persistent=False)
         self.register_buffer("task_sizes", torch.tensor(sizes, dtype=torch.int64), persistent=False)
-        self.shared = _conv_bn_relu(in_channels, cfg.proposal_channels)
+        self.shared = _conv_bn_relu(in_channels, cfg.proposal_channels, cfg.proposal_shared_kernel)
         self.tasks = nn.ModuleList(
             _TaskHead(cfg.proposal_channels, len(labels), cfg.proposal_head_convs) for labels in self.task_labels
         )
 
     def forward(self, bev: torch.Tensor, dense_regression: bool = True) -> list[dict[str, torch.Tensor]]:
-        conv, norm, relu = self.shared
-        x = relu(norm(conv2d(bev, conv.weight, conv.bias, padding=1)))
+        x = self._shared_features(bev)
         if not dense_regression:
             return [{"heatmap": heat, "shared": x} for heat in self._heatmaps(x)]
         if self.convs > 1:
@@ -239,9 +236,19 @@ class CenterPointHead(nn.Module):
         parts = merged.split([t.merged.out_channels for t in self.tasks], dim=1)
         return [task.split(part) for task, part in zip(self.tasks, parts)]
 
+    def _shared_features(self, bev: torch.Tensor) -> torch.Tensor:
+        """The shared conv-BN-ReLU; in eval mode with the BatchNorm folded into the conv."""
+        conv, norm, relu = self.shared
+        if self.training or norm.running_var is None:
+            return relu(norm(conv2d(bev, conv.weight, conv.bias, padding=conv.padding[0])))
+        scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)
+        bias = norm.bias - norm.running_mean * scale
+        return conv2d(bev, conv.weight * scale.view(-1, 1, 1, 1), bias, padding=conv.padding[0]).relu_()
+
     def _heatmaps(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Only the heatmap logits of each task; for single convs, all tasks in one conv."""
         if self.convs > 1:
-            return [task.heatmap(x) for task in self.tasks]
+            return [task.branches["heatmap"](x) for task in self.tasks]
         weight = torch.cat([t.merged.weight[: t.num_classes] for t in self.tasks])
         bias = torch.cat([t.merged.bias[: t.num_classes] for t in self.tasks])
         return list(conv2d(x, weight, bias, padding=1).split([t.num_classes for t in self.tasks], dim=1))
@@ -313,77 +320,113 @@ class CenterPointHead(nn.Module):
 
     # ----------------------------------------------------------------- decode
 
-    @torch.no_grad()
     def decode(self, preds: list[dict[str, torch.Tensor]], score_threshold: float) -> list[Proposals]:
         """Top-k per task of the max-pool-NMSed sigmoid heatmaps; scores below the threshold dropped.
 
-        All tasks and samples at once: one sigmoid and peak filter over the
-        concatenated heatmaps, a top-k per class, then one top-k over the
-        ``(B, task, class slot * k)`` layout, one gather (or, for ``dense_regression=False`` outputs, the
-        regression evaluated at the top-k cells); the same proposals as a loop over
-        tasks and samples with ``max_pool2d``.
         Returns one :class:`Proposals` per sample, in task order, each task's in
-        descending score; boxes are 9-dim, detached.
+        descending score; boxes are 9-dim, detached. See :func:`decode_proposals`.
         """
-        heat = torch.cat([p["heatmap"] for p in preds], dim=1).float().sigmoid()
-        b, _, h, w = heat.shape
-        heat = heat * (heat == local_max(heat, self.nms_kernel))
-        # A task's top k over its classes lie in the union of its classes' top k.
-        class_scores, class_pixels = heat.reshape(b, -1, h * w).topk(min(self.top_k, h * w), dim=2)  # (B, n, k)
-        k = class_scores.shape[2]
-        filler = class_scores.new_full((b, 1, k), float("-inf"))
-        slots = self.task_channels.flatten()
-        per_task = torch.cat((class_scores, filler), dim=1)[:, slots].reshape(b, len(preds), -1)  # (B, T, slots * k)
-        scores, index = per_task.topk(min(self.top_k, per_task.shape[2]), dim=2)  # (B, T, K)
-        pixels = torch.cat((class_pixels, class_pixels[:, :1]), dim=1)[:, slots].reshape(b, len(preds), -1)
-        slot, pixel = index // k, pixels.gather(2, index)
-        rows, cols = pixel // w, pixel % w
-        if "shared" in preds[0]:
-            regression = self.regression_at_cells(preds[0]["shared"], rows, cols)
-        else:
-            regression = torch.stack([_gather_regression(p, pixel[:, t]) for t, p in enumerate(preds)], dim=1)
-        boxes = _boxes_from_regression(regression, rows, cols, self.grid)  # (B, T, K, 9)
-        labels = self.task_label_table.unsqueeze(0).expand(b, -1, -1).gather(2, slot)
-        keep = (slot < self.task_sizes.view(1, -1, 1)) & (scores >= score_threshold)
-        return _split_samples(boxes.flatten(1, 2), scores.flatten(1), labels.flatten(1), keep.flatten(1))
+        return decode_proposals([self], [preds], score_threshold)[0]
 
-    def regression_at_cells(self, shared: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
-        """The regression ``(B, T, K, 10)`` of task ``t``'s branches at cells ``rows, cols (B, T, K)``
-        of the shared map ``shared (B, C, H, W)``, computed at those cells only.
 
-        Around each cell, the ``S x S`` window (``S = 2 convs + 1``, the branches'
-        receptive field) of the shared map is gathered, zero outside the map. The
-        branches' layers then run as valid convs on the windows, all tasks at once
-        (the tasks are conv groups), and the intermediate positions outside the map
-        are zeroed: the zero padding of the dense convs, so this is :meth:`forward`'s
-        function at those cells. BatchNorm uses its running statistics, so with
-        ``convs > 1`` the head must be in eval mode.
-        """
-        if self.convs > 1 and self.training:
-            raise ValueError("CenterPointHead: regression at the peaks needs eval-mode BatchNorm (proposal_head_convs > 1)")
-        b, c, h, w = shared.shape
-        _, tasks, k = rows.shape
-        offsets = torch.arange(-self.convs, self.convs + 1, device=shared.device)
-        size = offsets.numel()
-        wr = rows[..., None, None] + offsets.view(size, 1)  # (B, T, K, S, 1)
-        wc = cols[..., None, None] + offsets.view(1, size)  # (B, T, K, 1, S)
-        inside = (wr >= 0) & (wr < h) & (wc >= 0) & (wc < w)  # (B, T, K, S, S)
-        sample = torch.arange(b, device=shared.device).view(b, 1, 1, 1, 1)
-        windows = shared[sample, :, wr.clamp(0, h - 1), wc.clamp(0, w - 1)] * inside.unsqueeze(-1)  # (B, T, K, S, S, C)
-        y = windows.permute(0, 2, 1, 5, 3, 4).reshape(b * k, tasks * c, size, size)  # tasks as channel groups
-        inside = inside.permute(0, 2, 1, 3, 4).reshape(b * k, tasks, 1, size, size)
-        plans = [task.regression_layers() for task in self.tasks]
-        for depth, layer in enumerate(plans[0]):
-            per_task = [plan[depth] for plan in plans]
-            weight = torch.cat([p.weight for p in per_task])
-            bias = None if layer.bias is None else torch.cat([p.bias for p in per_task])
-            y = _valid_conv3x3(y, weight.to(y.dtype), None if bias is None else bias.to(y.dtype), tasks * layer.groups)
-            if layer.norm is not None:
-                stats = [torch.cat([p.norm[i] for p in per_task]) for i in range(4)]
-                y = F.relu(F.batch_norm(y, *stats, training=False, eps=layer.norm[4]))
-                mask = inside[..., depth + 1 : size - depth - 1, depth + 1 : size - depth - 1]
-                y = (y.view(b * k, tasks, -1, *mask.shape[-2:]) * mask).flatten(1, 2)
-        return y.view(b, k, tasks, -1).transpose(1, 2).float()
+@torch.no_grad()
+def decode_proposals(
+    heads: Sequence[CenterPointHead], preds: Sequence[list[dict[str, torch.Tensor]]], score_threshold: float
+) -> list[list[Proposals]]:
+    """The proposals ``[head][sample]`` of heads with one task layout (IFG's LiDAR and camera heads).
+
+    Per head, task and sample: the top ``proposals_per_task`` cells and classes of
+    the task's sigmoid heatmaps after ``nms_kernel`` max-pool NMS, scores below
+    ``score_threshold`` dropped. All heads, tasks and samples are decoded at once:
+    one sigmoid and peak filter over all heatmaps (heads and classes on the channel
+    axis), a top-k per class, one top-k per task over the ``(task, class slot * k)``
+    layout (a task's top k lie in the union of its classes' top k), the regression
+    at the selected cells, one transfer of the keep mask to the host. The result
+    equals a loop over tasks and samples with ``max_pool2d`` (up to the order of
+    tied scores).
+    """
+    head = heads[0]
+    layout = (head.task_labels, head.top_k, head.nms_kernel, head.grid)
+    if any((h.task_labels, h.top_k, h.nms_kernel, h.grid) != layout for h in heads):
+        raise ValueError("decode_proposals: the heads must share task groups, proposals_per_task, NMS kernel and grid")
+    groups, tasks = len(heads), len(head.task_labels)
+    logits = [p["heatmap"] for pred in preds for p in pred]
+    b, _, h, w = logits[0].shape
+    channels = sum(x.shape[1] for x in logits)
+    heat = torch.empty((b, channels, h, w), dtype=torch.float32, device=logits[0].device)
+    for x, part in zip(logits, heat.split([x.shape[1] for x in logits], dim=1)):
+        torch.sigmoid(x, out=part)  # concatenation and sigmoid in one pass
+    heat = heat.mul_(heat == local_max(heat, head.nms_kernel))
+    class_scores, class_pixels = heat.reshape(b, channels, h * w).topk(min(head.top_k, h * w), dim=2)  # (B, G * n, k)
+    k = class_scores.shape[2]
+    # Channel of each (head, task, class slot); padded slots read the -inf filler at index G * n.
+    per_head = channels // groups
+    slots = head.task_channels.unsqueeze(0) + per_head * torch.arange(groups, device=heat.device).view(-1, 1, 1)
+    slots = torch.where(head.task_channels == per_head, channels, slots).flatten()  # (G * T * S,)
+    filler = class_scores.new_full((b, 1, k), float("-inf"))
+    per_task = torch.cat((class_scores, filler), dim=1)[:, slots].reshape(b, groups * tasks, -1)  # (B, G * T, S * k)
+    scores, index = per_task.topk(min(head.top_k, per_task.shape[2]), dim=2)  # (B, G * T, K)
+    pixels = torch.cat((class_pixels, class_pixels[:, :1]), dim=1)[:, slots].reshape(b, groups * tasks, -1)
+    slot, pixel = index // k, pixels.gather(2, index)
+    shape = (b, groups, tasks, -1)
+    scores, slot, rows, cols = scores.view(shape), slot.view(shape), (pixel // w).view(shape), (pixel % w).view(shape)
+    if all("shared" in pred[0] for pred in preds):
+        regression = regression_at_cells(heads, [pred[0]["shared"] for pred in preds], rows, cols)
+    else:
+        cells = rows * w + cols  # (B, G, T, K) flat cell indices
+        regression = torch.stack([_gather_regression(pred, cells[:, g]) for g, pred in enumerate(preds)], dim=1)
+    boxes = _boxes_from_regression(regression, rows, cols, head.grid)  # (B, G, T, K, 9)
+    labels = head.task_label_table.expand(b, groups, -1, -1).gather(3, slot)
+    keep = (slot < head.task_sizes.view(1, 1, -1, 1)) & (scores >= score_threshold)
+    flat = _split_samples(*(t.flatten(0, 1).flatten(1, 2) for t in (boxes, scores, labels, keep)))  # rows (B * G, T * K)
+    return [flat[g::groups] for g in range(groups)]
+
+
+def regression_at_cells(
+    heads: Sequence[CenterPointHead], shared: Sequence[torch.Tensor], rows: torch.Tensor, cols: torch.Tensor
+) -> torch.Tensor:
+    """The regression ``(B, G, T, K, 10)`` of head ``g``'s task ``t`` at cells ``rows, cols (B, G, T, K)``
+    of its shared map ``shared[g] (B, C, H, W)``, computed at those cells only.
+
+    Around each cell, the ``S x S`` window (``S = 2 convs + 1``, the branches'
+    receptive field) of the shared map is gathered, zero outside the map. The
+    branches' layers then run as valid convs on the windows, all heads and tasks at
+    once (they are conv groups), and the intermediate positions outside the map are
+    zeroed: the zero padding of the dense convs, so this is the heads' ``forward``
+    at those cells. BatchNorm uses its running statistics, so with ``convs > 1`` the
+    heads must be in eval mode.
+    """
+    convs = heads[0].convs
+    if any(h.convs != convs for h in heads) or len({m.shape[1] for m in shared}) != 1:
+        raise ValueError("regression_at_cells: the heads must share proposal_head_convs and proposal_channels")
+    if convs > 1 and any(h.training for h in heads):
+        raise ValueError("regression_at_cells: regression at the peaks needs eval-mode BatchNorm (proposal_head_convs > 1)")
+    b, c, h, w = shared[0].shape
+    _, groups, tasks, k = rows.shape
+    offsets = torch.arange(-convs, convs + 1, device=rows.device)
+    size = offsets.numel()
+    wr = rows[..., None, None] + offsets.view(size, 1)  # (B, G, T, K, S, 1)
+    wc = cols[..., None, None] + offsets.view(1, size)  # (B, G, T, K, 1, S)
+    wr_in, wc_in = wr.clamp(0, h - 1), wc.clamp(0, w - 1)
+    inside = (wr_in == wr) & (wc_in == wc)  # (B, G, T, K, S, S)
+    sample = torch.arange(b, device=rows.device).view(b, 1, 1, 1, 1)
+    windows = torch.stack([m[sample, :, wr_in[:, g], wc_in[:, g]] for g, m in enumerate(shared)], dim=1)  # (B, G, T, K, S, S, C)
+    windows = windows * inside.unsqueeze(-1)
+    units = groups * tasks  # (head, task) pairs are the conv groups
+    y = windows.permute(0, 3, 1, 2, 6, 4, 5).reshape(b * k, units * c, size, size)
+    inside = inside.permute(0, 3, 1, 2, 4, 5).reshape(b * k, units, 1, size, size)
+    plans = [task.regression_layers() for head in heads for task in head.tasks]
+    for depth, layer in enumerate(plans[0]):
+        per_unit = [plan[depth] for plan in plans]
+        weight = torch.cat([p.weight for p in per_unit]).to(y.dtype)
+        bias = None if layer.bias is None else torch.cat([p.bias for p in per_unit]).to(y.dtype)
+        y = _valid_conv3x3(y, weight, bias, units * layer.groups)
+        if layer.norm is not None:
+            stats = [torch.cat([p.norm[i] for p in per_unit]) for i in range(4)]
+            y = F.relu(F.batch_norm(y, *stats, training=False, eps=layer.norm[4]))
+            mask = inside[..., depth + 1 : size - depth - 1, depth + 1 : size - depth - 1]
+            y = (y.view(b * k, units, -1, *mask.shape[-2:]) * mask).flatten(1, 2)
+    return y.view(b, k, groups, tasks, -1).permute(0, 2, 3, 1, 4).float()
 
 
 def _valid_conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, groups: int) -> torch.Tensor:
@@ -412,20 +455,23 @@ def local_max(heat: torch.Tensor, kernel: int) -> torch.Tensor:
         return heat
     h, w = heat.shape[-2:]
     padded = F.pad(heat, (r, r, r, r), value=float("-inf"))
-    rows = padded[..., 0:h, :]
-    for i in range(1, kernel):
-        rows = torch.maximum(rows, padded[..., i : i + h, :])
-    out = rows[..., 0:w]
-    for j in range(1, kernel):
-        out = torch.maximum(out, rows[..., j : j + w])
+    rows = torch.maximum(padded[..., 0:h, :], padded[..., 1 : 1 + h, :])
+    for i in range(2, kernel):
+        torch.maximum(rows, padded[..., i : i + h, :], out=rows)
+    out = torch.maximum(rows[..., 0:w], rows[..., 1 : 1 + w])
+    for j in range(2, kernel):
+        torch.maximum(out, rows[..., j : j + w], out=out)
     return out
 
 
-def _gather_regression(pred: dict[str, torch.Tensor], pixel: torch.Tensor) -> torch.Tensor:
-    """The dense regression maps of one task at flat cells ``pixel (B, K)`` -> ``(B, K, 10)``."""
-    maps = torch.cat([pred[name].float() for name, _ in REGRESSION_HEADS], dim=1)
-    b, n = maps.shape[:2]
-    return maps.reshape(b, n, -1).gather(2, pixel.unsqueeze(1).expand(-1, n, -1)).transpose(1, 2)
+def _gather_regression(preds: list[dict[str, torch.Tensor]], cells: torch.Tensor) -> torch.Tensor:
+    """The dense regression maps of each task ``t`` at its flat cells ``cells[:, t] (B, K)`` -> ``(B, T, K, 10)``."""
+    out = []
+    for t, pred in enumerate(preds):
+        maps = torch.cat([pred[name].float() for name, _ in REGRESSION_HEADS], dim=1)
+        b, n = maps.shape[:2]
+        out.append(maps.reshape(b, n, -1).gather(2, cells[:, t].unsqueeze(1).expand(-1, n, -1)).transpose(1, 2))
+    return torch.stack(out, dim=1)
 
 
 def _boxes_from_regression(regression: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, grid: BevGrid) -> torch.Tensor:

@@ -31,9 +31,10 @@ class DGFusionConfig:
     camera proposals, cosine loss.
 
     The ``proposal_*`` fields are the CenterPoint proposal heads (nuScenes
-    settings: 64-channel shared conv and heads, two convs per head, Gaussian
+    settings: 64-channel 3x3 shared conv and heads, two convs per head, Gaussian
     overlap 0.1, min radius 2, code weights with 0.2 on velocity, regression
-    weight 0.25, at most 83 boxes per task as CenterPoint's post-NMS cap).
+    weight 0.25, at most 83 boxes per task as CenterPoint's post-NMS cap);
+    ``proposal_shared_kernel`` is the shared conv's size (CenterPoint: 3).
     ``fuse_context_map``: the camera map that goes on to PGIE and the fuser is ``F_C``
     (False: Algorithm 1 takes ``F_C``; ``F_C'`` serves the proposals) or ``F_C'`` (True).
     """
@@ -50,6 +51,7 @@ class DGFusionConfig:
     proposal_tasks: tuple[tuple[str, ...], ...] = CENTERPOINT_TASKS
     proposal_channels: int = 64
     proposal_head_convs: int = 2
+    proposal_shared_kernel: int = 3
     proposals_per_task: int = 83
     proposal_nms_kernel: int = 3
     gaussian_overlap: float = 0.1
@@ -71,8 +73,9 @@ class DGFusionConfig:
         for name in ("proposal_channels", "proposal_head_convs", "proposals_per_task"):
             if getattr(self, name) < 1:
                 raise ValueError(f"dgfusion.{name}: expected a positive integer, got {getattr(self, name)}")
-        if self.proposal_nms_kernel < 1 or self.proposal_nms_kernel % 2 == 0:
-            raise ValueError(f"dgfusion.proposal_nms_kernel: expected an odd positive size, got {self.proposal_nms_kernel}")
+        for name in ("proposal_nms_kernel", "proposal_shared_kernel"):
+            if getattr(self, name) < 1 or getattr(self, name) % 2 == 0:
+                raise ValueError(f"dgfusion.{name}: expected an odd positive size, got {getattr(self, name)}")
         unknown = [name for task in self.proposal_tasks for name in task if name not in CLASS_NAMES]
         if unknown or not self.proposal_tasks:
             raise ValueError(f"dgfusion.proposal_tasks: expected groups of {CLASS_NAMES}, got unknown {unknown}")

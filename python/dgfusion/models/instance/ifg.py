@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dgfusion.conventions import BevGrid
-from dgfusion.models.instance.centerpoint import CenterPointHead, Proposals
+from dgfusion.models.instance.centerpoint import CenterPointHead, Proposals, decode_proposals
 from dgfusion.models.instance.config import DGFusionConfig
 from dgfusion.models.instance.gcnet import GlobalContext
 
@@ -129,8 +129,7 @@ class InstanceFeatureGenerator(nn.Module):
         dense = self.training  # the proposal losses need the dense regression maps
         lidar_preds = self.lidar_head(lidar_bev, dense_regression=dense)
         camera_preds = self.camera_head(camera_context, dense_regression=dense)
-        lidar_props = self.lidar_head.decode(lidar_preds, self.gamma)
-        camera_props = self.camera_head.decode(camera_preds, self.gamma)
+        lidar_props, camera_props = self.decode(lidar_preds, camera_preds)
         return IFGOutput(
             camera_context=camera_context,
             lidar_preds=lidar_preds,
@@ -138,6 +137,13 @@ class InstanceFeatureGenerator(nn.Module):
             lidar=[self._instances(lidar_bev[b], p) for b, p in enumerate(lidar_props)],
             camera=[self._instances(camera_context[b], p) for b, p in enumerate(camera_props)],
         )
+
+    def decode(
+        self, lidar_preds: list[dict[str, torch.Tensor]], camera_preds: list[dict[str, torch.Tensor]]
+    ) -> tuple[list[Proposals], list[Proposals]]:
+        """Both heads' proposals with score >= gamma, decoded in one pass (:func:`decode_proposals`)."""
+        lidar, camera = decode_proposals((self.lidar_head, self.camera_head), (lidar_preds, camera_preds), self.gamma)
+        return lidar, camera
 
     def _instances(self, bev: torch.Tensor, proposals: Proposals) -> Instances:
         features = instance_features(bev, proposals.boxes, self.key_samples, self.grid)
