@@ -13,8 +13,8 @@
 //! Arithmetic order (the same for any thread count): each output element starts from
 //! `bev` and adds the contributions `w_k * f_k[c]` in increasing `k`; `G_k` adds its
 //! cells in the order above; `<f_k, G_k>` uses the lane order of [`lane_dot`].
-//! Parallel loops split channels (forward) or features (backward), which never share
-//! an output element.
+//! Parallel loops split bands of map rows (forward) or features (backward), which
+//! never share an output element.
 
 use std::ops::{Add, AddAssign, Mul};
 
