@@ -140,9 +140,12 @@ def instrument(model: nn.Module, timer: StageTimer) -> None:
         for child, label in (("context", "ifg_context"), ("lidar_head", "ifg_heads"), ("camera_head", "ifg_heads")):
             if isinstance(getattr(ifg, child, None), nn.Module):
                 timer.hook(getattr(ifg, child), label)
-        for child in ("lidar_head", "camera_head"):
-            if hasattr(getattr(ifg, child, None), "decode"):
-                timer.wrap(getattr(ifg, child), "decode", "ifg_decode")
+        if callable(getattr(ifg, "decode", None)):  # both heads' proposals, decoded together
+            timer.wrap(ifg, "decode", "ifg_decode")
+        else:  # each head decodes its own proposals
+            for child in ("lidar_head", "camera_head"):
+                if callable(getattr(getattr(ifg, child, None), "decode", None)):
+                    timer.wrap(getattr(ifg, child), "decode", "ifg_decode")
 
 
 @dataclass
