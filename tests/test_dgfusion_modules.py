@@ -8,7 +8,15 @@ import pytest
 import torch
 
 from dgfusion.conventions import BevGrid
-from dgfusion.models.instance.centerpoint import CenterPointHead, draw_gaussians, gaussian_radius
+from dgfusion.models.instance.centerpoint import (
+    CenterPointHead,
+    Proposals,
+    decode_proposals,
+    draw_gaussians,
+    gaussian_radius,
+    local_max,
+    regression_at_cells,
+)
 from dgfusion.models.instance.config import DGFusionConfig
 from dgfusion.models.instance.dipm import DifficultyAwarePairMatcher, SampleMatches
 from dgfusion.models.instance.gcnet import GlobalContext
@@ -21,6 +29,7 @@ from dgfusion.models.instance.ifg import (
     sample_bev,
 )
 from dgfusion.models.instance.igpe import IGPE, distance_weights
+from dgfusion.models.instance.layout import conv2d
 from dgfusion.models.instance.losses import CosineLoss, cosine_pair_loss
 from dgfusion.models.instance.pgie import PGIE
 
@@ -214,6 +223,147 @@ def test_centerpoint_untrained_scores_fall_below_gamma_and_empty_gt_trains():
     loss.backward()
 
 
+def decode_reference(head: CenterPointHead, preds, score_threshold: float):
+    """CenterPoint's decoding as loops over tasks and samples: max_pool2d NMS on the sigmoid
+    heatmap, top-k over the task's classes and cells, regression read at the peak cells."""
+    out = [([], [], []) for _ in range(preds[0]["heatmap"].shape[0])]
+    for pred, labels in zip(preds, head.task_labels):
+        heat = pred["heatmap"].float().sigmoid()
+        b, n, h, w = heat.shape
+        heat = heat * (heat == torch.nn.functional.max_pool2d(heat, head.nms_kernel, 1, head.nms_kernel // 2))
+        for i in range(b):
+            scores, index = heat[i].flatten().topk(min(head.top_k, n * h * w))
+            for score, idx in zip(scores.tolist(), index.tolist()):
+                if score < score_threshold:
+                    continue
+                cls, row, col = idx // (h * w), idx % (h * w) // w, idx % w
+                r = {name: pred[name][i, :, row, col] for name in ("reg", "height", "dim", "rot", "vel")}
+                x, y = GRID.to_metric(torch.tensor([row + r["reg"][1], col + r["reg"][0]])).tolist()
+                yaw = math.atan2(r["rot"][0], r["rot"][1])
+                box = [x, y, r["height"][0], *r["dim"].clamp(-5, 5).exp().tolist(), yaw, *r["vel"].tolist()]
+                out[i][0].append(box), out[i][1].append(score), out[i][2].append(labels[cls])
+    return [(torch.tensor(b).reshape(-1, 9), torch.tensor(s), torch.tensor(l, dtype=torch.int64)) for b, s, l in out]
+
+
+def _assert_same_proposals(got, want):
+    assert len(got) == len(want)
+    for g, (boxes, scores, labels) in zip(got, want):
+        assert g.labels.tolist() == labels.tolist()
+        torch.testing.assert_close(g.scores, scores)
+        torch.testing.assert_close(g.boxes, boxes, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("top_k, threshold", [(4, 0.0), (7, 0.6), (500, 0.5)])  # 500 > H * W: every cell of a 1-class task
+def test_batched_decoding_equals_the_per_task_loop(top_k, threshold):
+    gen = torch.Generator().manual_seed(7)
+    head = CenterPointHead(5, DGFusionConfig(proposal_channels=8, proposals_per_task=top_k), GRID)
+    preds = []
+    for n in (1, 2, 2, 1, 2, 2):
+        pred = {"heatmap": torch.randn(2, n, H, W, generator=gen) * 2}
+        pred.update({name: torch.randn(2, c, H, W, generator=gen) for name, c in (("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2))})
+        preds.append(pred)
+    got = head.decode(preds, threshold)
+    _assert_same_proposals(got, decode_reference(head, preds, threshold))
+    assert all(len(p) > 0 for p in got)
+
+
+def test_local_max_equals_max_pool():
+    gen = torch.Generator().manual_seed(8)
+    heat = torch.randint(0, 4, (2, 3, 9, 11), generator=gen).float()  # many ties
+    heat[0, 0, 0, 0] = float("-inf")
+    for kernel in (1, 3, 5):
+        want = torch.nn.functional.max_pool2d(heat, kernel, stride=1, padding=kernel // 2)
+        assert torch.equal(local_max(heat, kernel), want)
+
+
+def _random_batch_norms(module: torch.nn.Module, gen: torch.Generator) -> None:
+    for m in module.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(torch.randn(m.num_features, generator=gen))
+            m.running_var.copy_(torch.rand(m.num_features, generator=gen) + 0.5)
+            m.weight.data.copy_(torch.randn(m.num_features, generator=gen))
+            m.bias.data.copy_(torch.randn(m.num_features, generator=gen))
+
+
+@pytest.mark.parametrize("convs", [1, 2, 3])
+def test_regression_at_the_peaks_equals_the_dense_maps(convs):
+    """Eval mode: ``dense_regression=False`` evaluates the branches at the top-k cells only; the
+    proposals equal those from the dense maps, also at the map's corners and edges (zero padding)."""
+    gen = torch.Generator().manual_seed(convs)
+    torch.manual_seed(convs)
+    cfg = DGFusionConfig(proposal_channels=6, proposals_per_task=5, proposal_head_convs=convs)
+    head = CenterPointHead(5, cfg, GRID)
+    _random_batch_norms(head, gen)
+    head.eval()
+    bev = torch.randn(2, 5, H, W, generator=gen)
+    with torch.no_grad():
+        dense, sparse = head(bev), head(bev, dense_regression=False)
+    assert set(sparse[0]) == {"heatmap", "shared"}
+    _assert_same_proposals(head.decode(sparse, 0.0), decode_reference(head, dense, 0.0))
+    for d, s in zip(dense, sparse):
+        torch.testing.assert_close(s["heatmap"], d["heatmap"])
+        border = torch.full_like(d["heatmap"], -9.0)  # peaks on the border: windows reach outside the map
+        for r, c in ((0, 0), (0, W - 1), (H - 1, 0), (H - 1, W - 1), (0, 7), (5, W - 1), (1, 1)):
+            border[:, :, r, c] = 1.0 + r / 10 + c / 1000 + torch.arange(border.shape[1]) / 20  # no tied sigmoids
+        d["heatmap"] = s["heatmap"] = border
+    for threshold in (0.0, 0.99):
+        _assert_same_proposals(head.decode(sparse, threshold), decode_reference(head, dense, threshold))
+    head.train()
+    if convs > 1:  # training-mode BatchNorm needs the dense maps
+        with pytest.raises(ValueError, match="eval-mode BatchNorm"):
+            head.decode(sparse, 0.0)
+
+
+def test_heads_decoded_together_equal_each_alone():
+    torch.manual_seed(9)
+    cfg = DGFusionConfig(proposal_channels=8, proposals_per_task=6, proposal_shared_kernel=1)
+    lidar_head, camera_head = CenterPointHead(5, cfg, GRID).eval(), CenterPointHead(3, cfg, GRID).eval()
+    assert lidar_head.shared[0].kernel_size == (1, 1)
+    fc = torch.randn(2, 3, H, W).contiguous(memory_format=torch.channels_last)  # as the camera encoder gives it
+    with torch.no_grad():
+        lp, cp = lidar_head(torch.randn(2, 5, H, W), dense_regression=False), camera_head(fc, dense_regression=False)
+        lidar, camera = decode_proposals([lidar_head, camera_head], [lp, cp], 0.05)
+        for got, head, preds in ((lidar, lidar_head, lp), (camera, camera_head, cp)):
+            want = head.decode(preds, 0.05)
+            assert [len(p) for p in got] == [len(p) for p in want] and len(got[0]) > 0
+            for g, w in zip(got, want):
+                assert torch.equal(g.labels, w.labels) and torch.equal(g.scores, w.scores)
+                torch.testing.assert_close(g.boxes, w.boxes)
+        other = CenterPointHead(5, DGFusionConfig(proposal_channels=8, proposals_per_task=3), GRID).eval()
+        with pytest.raises(ValueError, match="decode_proposals"):
+            decode_proposals([lidar_head, other], [lp, lp], 0.0)
+        rows = torch.zeros(1, 2, 6, 1, dtype=torch.int64)
+        with pytest.raises(ValueError, match="regression_at_cells"):
+            regression_at_cells([lidar_head, camera_head], [lp[0]["shared"], torch.zeros(1, 4, H, W)], rows, rows)
+    with pytest.raises(ValueError, match="proposal_shared_kernel"):
+        DGFusionConfig(proposal_shared_kernel=2)
+
+
+def test_ifg_eval_decodes_the_proposals_of_its_dense_heads():
+    torch.manual_seed(11)
+    cfg = DGFusionConfig(gamma=0.05, proposal_channels=8, proposals_per_task=3)  # CenterPoint's two convs per branch
+    ifg = InstanceFeatureGenerator(6, 4, cfg, GRID).eval()
+    fl, fc = torch.randn(2, 6, H, W), torch.randn(2, 4, H, W)
+    with torch.no_grad():
+        out = ifg(fl, fc)
+        lidar = decode_reference(ifg.lidar_head, ifg.lidar_head(fl), 0.05)
+        camera = decode_reference(ifg.camera_head, ifg.camera_head(ifg.context(fc)), 0.05)
+    assert "reg" not in out.lidar_preds[0] and "reg" not in out.camera_preds[0]
+    for got, want in ((out.lidar, lidar), (out.camera, camera)):
+        assert len(got[0]) > 0
+        _assert_same_proposals([Proposals(i.boxes, i.scores, i.labels) for i in got], want)
+
+
+def test_convs_follow_the_input_layout():
+    gen = torch.Generator().manual_seed(10)
+    for kernel, padding in ((1, 0), (3, 1)):
+        x = torch.randn(2, 6, 5, 7, generator=gen)
+        weight, bias = torch.randn(4, 6, kernel, kernel, generator=gen), torch.randn(4, generator=gen)
+        want = torch.nn.functional.conv2d(x, weight, bias, padding=padding)
+        for layout in (torch.contiguous_format, torch.channels_last):
+            torch.testing.assert_close(conv2d(x.contiguous(memory_format=layout), weight, bias, padding), want)
+
+
 def test_ifg_shapes_and_gamma_filter():
     cfg = DGFusionConfig(gamma=0.0, proposal_channels=8, proposals_per_task=3, key_samples="center_midpoints")
     ifg = InstanceFeatureGenerator(6, 4, cfg, GRID)
@@ -282,6 +432,8 @@ def test_pgie_without_pairs_keeps_the_map_and_the_graph():
     li, ci = (Instances(i.features.float(), i.boxes.float(), i.scores.float(), i.labels) for i in (li, ci))
     out = pgie(fc, [li], [ci], [pairs_record([], [], [], li, ci)])
     assert torch.equal(out.camera_bev, fc) and out.eip_lidar.shape == (0, 4)
+    with torch.no_grad():  # nothing to add and no graph to keep: the map itself, no copy
+        assert pgie(fc, [li], [ci], [pairs_record([], [], [], li, ci)]).camera_bev is fc
     out.camera_bev.sum().backward()  # Point_Squeeze is in the graph (zero gradient): DDP sees it used
     assert pgie.point_squeeze.weight.grad is not None
 
@@ -347,6 +499,8 @@ def test_igpe_without_pairs_keeps_the_map_and_the_graph():
     li, ci = (Instances(i.features.float(), i.boxes.float(), i.scores.float(), i.labels) for i in (li, ci))
     out = igpe(fl, [li, li], [ci, ci], [pairs_record([], [], [], li, ci)] * 2)
     assert torch.equal(out, fl)
+    with torch.no_grad():
+        assert igpe(fl, [li, li], [ci, ci], [pairs_record([], [], [], li, ci)] * 2) is fl
     out.sum().backward()  # Point_Excitation is in the graph (zero gradient): DDP sees it used
     assert igpe.point_excitation.weight.grad is not None
 
