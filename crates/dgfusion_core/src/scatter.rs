@@ -160,21 +160,29 @@ fn huge_page_zeros<T: Real>(len: usize) -> Vec<T> {
 /// for the streams around it).
 const BAND_BYTES: usize = 1 << 20;
 
+/// One feature's entry in a band's list: the feature and its band-local cells (`u32::MAX`: skip).
+#[derive(Clone, Copy)]
+struct Entry {
+    k: u32,
+    local: [u32; 4],
+}
+
 /// The dense forward, in bands of whole map rows.
 ///
-/// Pass 1 streams through the features once and writes `w_k * f_k` into per-band
-/// lists (a feature whose neighbours straddle two bands goes into both), in
-/// increasing `k`. Pass 2, one band per job, copies the band of `bev` into a
-/// cell-major `(cells, C)` accumulator small enough for L2, adds its list in order
-/// (four contiguous runs of `C` values per feature) and copies the band back into
-/// the `(C, H, W)` output. Every memory stream is sequential except the in-cache
-/// accumulator.
+/// A counting sort lists, per band, the features touching it (a feature whose
+/// neighbours straddle two bands goes into both) in increasing `k`, as small index
+/// entries. Then, one band per job, the band of `bev` is copied into a cell-major
+/// `(cells, C)` accumulator small enough for L2, each listed feature row is read
+/// straight from `features` and `w_k * f_k` added to its cells (four contiguous runs
+/// of `C` values), and the band is copied back into the `(C, H, W)` output while it
+/// is hot. So `bev` and `features` are read once, the output is written once, and the
+/// only strided accesses stay in cache.
 fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features: &[T], weights: &[T], band_rows: usize) -> Vec<T> {
     let (h, w, c) = (plan.height, plan.width, channels);
     let hw = h * w;
     let band_cells = band_rows * w;
     let bands = h.div_ceil(band_rows);
-    // `cell / band_cells` without an integer division per cell (they dominated pass 1):
+    // `cell / band_cells` without an integer division per cell (they dominated the sort):
     // a float estimate, corrected by one step where rounding put it across a boundary.
     let inverse = 1.0 / band_cells as f64;
     let band_of = |cell: usize| {
@@ -205,28 +213,22 @@ fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features
     for b in 0..bands {
         start[b + 1] += start[b];
     }
-    // Pass 1: per entry, the band-local cells (u32::MAX: skip) and the weighted feature.
-    let entries = start[bands];
-    let mut local = vec![[u32::MAX; 4]; entries];
-    let mut weighted = huge_page_zeros::<T>(entries * c);
+    let mut entries = vec![Entry { k: 0, local: [u32::MAX; 4] }; start[bands]];
     let mut next = start.clone();
     for (k, cells) in plan.cells.iter().enumerate() {
-        let f = &features[k * c..(k + 1) * c];
         for b in touched(cells).into_iter().flatten() {
-            let e = next[b];
+            let e = &mut entries[next[b]];
             next[b] += 1;
+            e.k = k as u32;
             let base = (b * band_cells) as i64;
-            for (l, &cell) in local[e].iter_mut().zip(cells) {
+            for (l, &cell) in e.local.iter_mut().zip(cells) {
                 if cell >= base && cell < base + band_cells as i64 {
                     *l = (cell - base) as u32;
                 }
             }
-            for (o, &x) in weighted[e * c..(e + 1) * c].iter_mut().zip(f) {
-                *o = weights[k] * x;
-            }
         }
     }
-    // Pass 2: each band owns its rows of every output plane.
+    // Each band owns its rows of every output plane.
     let mut out = huge_page_zeros::<T>(bev.len());
     let mut band_planes: Vec<Vec<&mut [T]>> = (0..bands).map(|_| Vec::with_capacity(c)).collect();
     for plane in out.chunks_mut(hw) {
@@ -250,12 +252,17 @@ fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features
                 }
             }
         }
-        for e in start[b]..start[b + 1] {
-            let v = &weighted[e * c..(e + 1) * c];
-            for &l in local[e].iter().filter(|&&l| l != u32::MAX) {
+        let list = &entries[start[b]..start[b + 1]];
+        for (i, e) in list.iter().enumerate() {
+            if let Some(ahead) = list.get(i + PREFETCH_AHEAD) {
+                prefetch_row(&features[ahead.k as usize * c..(ahead.k as usize + 1) * c]);
+            }
+            let k = e.k as usize;
+            let (f, wk) = (&features[k * c..(k + 1) * c], weights[k]);
+            for &l in e.local.iter().filter(|&&l| l != u32::MAX) {
                 let row = &mut acc[l as usize * c..(l as usize + 1) * c];
-                for (a, &x) in row.iter_mut().zip(v) {
-                    *a += x;
+                for (a, &x) in row.iter_mut().zip(f) {
+                    *a += wk * x;
                 }
             }
         }
@@ -270,6 +277,26 @@ fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features
     };
     threads::install(|| band_planes.into_par_iter().enumerate().for_each_init(Vec::new, work));
     out
+}
+
+/// Features listed ahead of the one being added whose rows are prefetched (the list
+/// skips through `features`, which defeats the hardware prefetcher between rows).
+const PREFETCH_AHEAD: usize = 4;
+
+/// Hints the cache lines of `row` into L1.
+#[inline(always)]
+fn prefetch_row<T>(row: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let bytes = std::mem::size_of_val(row);
+        let p = row.as_ptr() as *const i8;
+        for off in (0..bytes).step_by(64) {
+            // SAFETY: prefetching is a hint and never faults; `off` stays inside `row`.
+            unsafe { std::arch::x86_64::_mm_prefetch(p.add(off), std::arch::x86_64::_MM_HINT_T0) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = row;
 }
 
 /// Lanes of [`lane_dot`].
