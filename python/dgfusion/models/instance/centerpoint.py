@@ -341,7 +341,8 @@ def decode_proposals(
     one sigmoid and peak filter over all heatmaps (heads and classes on the channel
     axis), a top-k per class, one top-k per task over the ``(task, class slot * k)``
     layout (a task's top k lie in the union of its classes' top k), the regression
-    at the selected cells, one transfer of the keep mask to the host. The result
+    at the selected cells, one transfer of the keep mask to the host (the only sync
+    on CUDA; the regression is skipped when nothing is kept). The result
     equals a loop over tasks and samples with ``max_pool2d`` (up to the order of
     tied scores).
     """
@@ -370,6 +371,10 @@ def decode_proposals(
     slot, pixel = index // k, pixels.gather(2, index)
     shape = (b, groups, tasks, -1)
     scores, slot, rows, cols = scores.view(shape), slot.view(shape), (pixel // w).view(shape), (pixel % w).view(shape)
+    keep = ((slot < head.task_sizes.view(1, 1, -1, 1)) & (scores >= score_threshold)).cpu()  # the one host transfer
+    if not keep.any():  # e.g. untrained heads at gamma 0.7: nothing to regress
+        none = Proposals(scores.new_zeros((0, 9)), scores.new_zeros(0), slot.new_zeros(0))
+        return [[none] * b for _ in range(groups)]
     if all("shared" in pred[0] for pred in preds):
         regression = regression_at_cells(heads, [pred[0]["shared"] for pred in preds], rows, cols)
     else:
@@ -377,7 +382,6 @@ def decode_proposals(
         regression = torch.stack([_gather_regression(pred, cells[:, g]) for g, pred in enumerate(preds)], dim=1)
     boxes = _boxes_from_regression(regression, rows, cols, head.grid)  # (B, G, T, K, 9)
     labels = head.task_label_table.expand(b, groups, -1, -1).gather(3, slot)
-    keep = (slot < head.task_sizes.view(1, 1, -1, 1)) & (scores >= score_threshold)
     flat = _split_samples(*(t.flatten(0, 1).flatten(1, 2) for t in (boxes, scores, labels, keep)))  # rows (B * G, T * K)
     return [flat[g::groups] for g in range(groups)]
 
@@ -483,13 +487,10 @@ def _boxes_from_regression(regression: torch.Tensor, rows: torch.Tensor, cols: t
 
 
 def _split_samples(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, keep: torch.Tensor) -> list[Proposals]:
-    """Per sample the kept rows of ``boxes (B, N, 9)``, ``scores (B, N)``, ``labels (B, N)``.
-
-    The small mask goes to the host once (one sync on CUDA for the whole batch).
-    """
-    keep_host = keep.cpu()
-    counts = keep_host.sum(dim=1).tolist()
-    index = keep_host.flatten().nonzero().squeeze(1).to(boxes.device)
+    """Per sample the rows of ``boxes (B, N, 9)``, ``scores (B, N)``, ``labels (B, N)`` where the
+    host mask ``keep (B, N)`` is set."""
+    counts = keep.sum(dim=1).tolist()
+    index = keep.flatten().nonzero().squeeze(1).to(boxes.device)
     parts = [t.flatten(0, 1)[index].split(counts) for t in (boxes, scores, labels)]
     return [Proposals(*sample) for sample in zip(*parts)]
 
