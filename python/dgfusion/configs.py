@@ -123,7 +123,9 @@ def dgfusion_paper() -> DetectorConfig:
 
 def dgfusion_small() -> DetectorConfig:
     """``bevfusion_small`` plus DGFusion with the paper's thresholds and losses and CPU-sized
-    proposal heads (16 channels, only the final conv per branch, 20 boxes per task).
+    proposal heads: a 1x1 shared conv to 8 channels (CenterPoint: 3x3 to 64), one 3x3 conv
+    per branch (CenterPoint: two), 20 boxes per task: the choice that keeps DGFusion within
+    1.1x the baseline's CPU latency (``benchmarks/bench_model.py``).
 
     With gamma 0.7 the untrained heads (scores near 0.1) give no proposals early in
     training, so EIP is empty and ``L_Cos`` uses its historical maximum, as the paper
@@ -131,7 +133,9 @@ def dgfusion_small() -> DetectorConfig:
     """
     cfg = bevfusion_small()
     cfg.name = "dgfusion_small"
-    cfg.dgfusion = DGFusionConfig(gamma=0.7, eta=0.7, proposal_channels=16, proposal_head_convs=1, proposals_per_task=20)
+    cfg.dgfusion = DGFusionConfig(
+        gamma=0.7, eta=0.7, proposal_channels=8, proposal_shared_kernel=1, proposal_head_convs=1, proposals_per_task=20
+    )
     return cfg
 
 

@@ -30,7 +30,10 @@ impl Strategy {
             "collision" => Ok(Strategy::Collision),
             "cbgs" => Ok(Strategy::Cbgs),
             "none" => Ok(Strategy::None),
-            other => Err(Error::invalid(argument, format!("unknown grouping {other:?}; expected \"collision\", \"cbgs\", \"none\" or a class-to-group list"))),
+            other => Err(Error::invalid(
+                argument,
+                format!("unknown grouping {other:?}; expected \"collision\", \"cbgs\", \"none\" or a class-to-group list"),
+            )),
         }
     }
 

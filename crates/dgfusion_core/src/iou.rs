@@ -264,10 +264,7 @@ pub fn iou_3d_matrix(a: &[Box3d], b: &[Box3d]) -> Vec<f32> {
 /// Rotated BEV IoU of the pairs `(a[i], b[i])`; the lengths must match.
 pub fn iou_bev_aligned(a: &[Box3d], b: &[Box3d]) -> Result<Vec<f32>> {
     if a.len() != b.len() {
-        return Err(Error::invalid(
-            "boxes_b",
-            format!("expected as many boxes as boxes_a ({}), got {}", a.len(), b.len()),
-        ));
+        return Err(Error::invalid("boxes_b", format!("expected as many boxes as boxes_a ({}), got {}", a.len(), b.len())));
     }
     Ok(threads::install(|| a.par_iter().zip(b.par_iter()).map(|(p, q)| iou_bev(p, q)).collect()))
 }
@@ -338,7 +335,15 @@ mod tests {
             ((s >> 40) as f32) / (1u64 << 24) as f32
         };
         let mut boxes: Vec<Box3d> = (0..300)
-            .map(|_| Box3d { x: rnd() * 60.0 - 30.0, y: rnd() * 20.0, z: rnd(), dx: rnd() * 15.0, dy: rnd() * 3.0, dz: 1.0 + rnd(), yaw: rnd() * 7.0 })
+            .map(|_| Box3d {
+                x: rnd() * 60.0 - 30.0,
+                y: rnd() * 20.0,
+                z: rnd(),
+                dx: rnd() * 15.0,
+                dy: rnd() * 3.0,
+                dz: 1.0 + rnd(),
+                yaw: rnd() * 7.0,
+            })
             .collect();
         boxes[5].x = f32::NAN;
         boxes[9].dx = f32::INFINITY;

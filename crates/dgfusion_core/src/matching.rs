@@ -46,11 +46,9 @@ pub struct ArgumentNames {
 }
 
 /// The names of `match_instances`' LiDAR arguments.
-pub const LIDAR_ARGUMENTS: ArgumentNames =
-    ArgumentNames { boxes: "lidar_boxes", features: "lidar_features", labels: "lidar_labels" };
+pub const LIDAR_ARGUMENTS: ArgumentNames = ArgumentNames { boxes: "lidar_boxes", features: "lidar_features", labels: "lidar_labels" };
 /// The names of `match_instances`' camera arguments.
-pub const CAMERA_ARGUMENTS: ArgumentNames =
-    ArgumentNames { boxes: "camera_boxes", features: "camera_features", labels: "camera_labels" };
+pub const CAMERA_ARGUMENTS: ArgumentNames = ArgumentNames { boxes: "camera_boxes", features: "camera_features", labels: "camera_labels" };
 
 impl Instances<'_> {
     /// Number of instances.
@@ -69,22 +67,37 @@ impl Instances<'_> {
         if self.features.len() != n * self.width {
             return Err(Error::invalid(
                 names.features,
-                format!("expected {n} rows of width {} ({} values, one per box of {}), got {} values", self.width, n * self.width, names.boxes, self.features.len()),
+                format!(
+                    "expected {n} rows of width {} ({} values, one per box of {}), got {} values",
+                    self.width,
+                    n * self.width,
+                    names.boxes,
+                    self.features.len()
+                ),
             ));
         }
         if self.labels.len() != n {
-            return Err(Error::invalid(names.labels, format!("expected {n} labels (one per box of {}), got {}", names.boxes, self.labels.len())));
+            return Err(Error::invalid(
+                names.labels,
+                format!("expected {n} labels (one per box of {}), got {}", names.boxes, self.labels.len()),
+            ));
         }
         let finite = |b: &Box3d| [b.x, b.y, b.dx, b.dy, b.yaw].iter().all(|v| v.is_finite());
         if let Some(i) = self.boxes.iter().position(|b| !finite(b)) {
             return Err(Error::invalid(names.boxes, format!("box {i} has a non-finite BEV value")));
         }
-        if let Some(p) = self.features.iter().position(|v| !v.is_finite()) {
+        // Blocks reduced without early exit vectorise; the scan of the first bad block names the row.
+        let bad = |v: &f32| !v.is_finite();
+        if let Some(block) = self.features.chunks(FINITE_BLOCK).position(|b| b.iter().fold(false, |acc, v| acc | bad(v))) {
+            let p = block * FINITE_BLOCK + self.features[block * FINITE_BLOCK..].iter().position(bad).unwrap_or(0);
             return Err(Error::invalid(names.features, format!("row {} has a non-finite value", p / self.width.max(1))));
         }
         Ok(())
     }
 }
+
+/// Features checked per block of the finiteness scan.
+const FINITE_BLOCK: usize = 256;
 
 /// DIPM output. Index pairs are `[usize; 2]` rows in the order documented per field.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -115,7 +128,7 @@ pub fn match_instances(lidar: &Instances, camera: &Instances, iou_threshold: f32
     let lidar_groups = groups.groups_of(LIDAR_ARGUMENTS.labels, lidar.labels)?;
     let camera_groups = groups.groups_of(CAMERA_ARGUMENTS.labels, camera.labels)?;
 
-    let candidates = lidar_dominant_pairs(&best_camera(lidar.boxes, camera.boxes), camera.len(), iou_threshold);
+    let candidates = lidar_dominant_pairs(&best_camera_above(lidar.boxes, camera.boxes, iou_threshold), camera.len(), iou_threshold);
     let easy: Vec<(usize, usize, f32)> = candidates.into_iter().filter(|&(i, j, _)| lidar_groups[i] == camera_groups[j]).collect();
 
     let mut out = Matches {
@@ -159,6 +172,15 @@ pub fn match_instances(lidar: &Instances, camera: &Instances, iou_threshold: f32
 /// every other pair has disjoint footprints and IoU exactly 0. With proposals spread
 /// over a scene this skips almost all of the `N_L * N_C` pairs.
 pub fn best_camera(lidar: &[Box3d], camera: &[Box3d]) -> Vec<(usize, f32)> {
+    best_camera_above(lidar, camera, f32::NEG_INFINITY)
+}
+
+/// [`best_camera`] where only rows whose best IoU reaches `threshold` must be exact
+/// (the others are dropped by stage 1 anyway): pairs whose IoU bound is below
+/// `threshold` are skipped. The bound takes the intersection as at most the overlap
+/// of the (widened) axis-aligned footprints and the smaller area; a margin far above
+/// rounding keeps every pair whose computed IoU could reach `threshold`.
+fn best_camera_above(lidar: &[Box3d], camera: &[Box3d], threshold: f32) -> Vec<(usize, f32)> {
     if camera.is_empty() {
         return Vec::new();
     }
@@ -168,6 +190,9 @@ pub fn best_camera(lidar: &[Box3d], camera: &[Box3d]) -> Vec<(usize, f32)> {
     order.sort_unstable_by(|&a, &b| ac[a][0].total_cmp(&ac[b][0]));
     let x_min: Vec<f64> = order.iter().map(|&j| ac[j][0]).collect();
     let widest = ac.iter().map(|b| b[2] - b[0]).fold(0.0f64, f64::max);
+    let area = |b: &Box3d| (b.dx as f64).abs() * (b.dy as f64).abs();
+    let (area_l, area_c): (Vec<f64>, Vec<f64>) = (lidar.iter().map(area).collect(), camera.iter().map(area).collect());
+    let floor = threshold as f64 - 1e-6;
     let row = |i: usize| {
         let a = &al[i];
         let lo = x_min.partition_point(|&x| x < a[0] - widest);
@@ -176,6 +201,11 @@ pub fn best_camera(lidar: &[Box3d], camera: &[Box3d]) -> Vec<(usize, f32)> {
         for &j in &order[lo..hi] {
             let b = &ac[j];
             if b[2] >= a[0] && b[1] <= a[3] && a[1] <= b[3] {
+                let overlap = (a[2].min(b[2]) - a[0].max(b[0])) * (a[3].min(b[3]) - a[1].max(b[1]));
+                let inter = overlap.min(area_l[i].min(area_c[j]));
+                if inter < floor * (area_l[i] + area_c[j] - inter) {
+                    continue;
+                }
                 let v = iou::iou_rect(&rl[i], &rc[j]);
                 // Candidates come in x order: ties go to the lower index explicitly.
                 if v > best.1 || (v == best.1 && j < best.0) {
@@ -437,9 +467,7 @@ mod tests {
 
     /// First argmax of every row of a row-major matrix (the reference for `best_camera`).
     fn row_argmax(iou: &[f32], m: usize) -> Vec<(usize, f32)> {
-        iou.chunks_exact(m)
-            .map(|row| row.iter().enumerate().fold((0, row[0]), |b, (j, &v)| if v > b.1 { (j, v) } else { b }))
-            .collect()
+        iou.chunks_exact(m).map(|row| row.iter().enumerate().fold((0, row[0]), |b, (j, &v)| if v > b.1 { (j, v) } else { b })).collect()
     }
 
     #[test]
@@ -511,10 +539,12 @@ mod tests {
     #[test]
     fn best_camera_equals_dense_argmax() {
         // Boxes on a 6 m lattice with sizes up to 8 m: many overlaps, rotations, exact copies.
-        let boxes: Vec<Box3d> = (0..60).map(|i| {
-            let f = i as f32;
-            bx((i % 8) as f32 * 6.0 - 20.0, (i / 8) as f32 * 5.0 - 15.0, 1.0 + (f * 0.7) % 7.0, 1.0 + (f * 1.3) % 3.0, f * 0.37)
-        }).collect();
+        let boxes: Vec<Box3d> = (0..60)
+            .map(|i| {
+                let f = i as f32;
+                bx((i % 8) as f32 * 6.0 - 20.0, (i / 8) as f32 * 5.0 - 15.0, 1.0 + (f * 0.7) % 7.0, 1.0 + (f * 1.3) % 3.0, f * 0.37)
+            })
+            .collect();
         let (a, b) = (&boxes[..40], &boxes[20..]);
         let dense = iou::iou_bev_matrix(a, b);
         assert!(dense.iter().filter(|&&v| v > 0.0).count() > 10, "the scene must have overlaps");
@@ -550,7 +580,8 @@ mod tests {
         let pw = width.div_ceil(LANES) * LANES;
         let padded = pad_rows(&features, width, pw);
         let row_p = |i: usize| &padded[i * pw..(i + 1) * pw];
-        let (q, r): ([&[f32]; TILE_Q], [&[f32]; TILE_R]) = (std::array::from_fn(|i| row_p(queries[i])), std::array::from_fn(|i| row_p(refs[i])));
+        let (q, r): ([&[f32]; TILE_Q], [&[f32]; TILE_R]) =
+            (std::array::from_fn(|i| row_p(queries[i])), std::array::from_fn(|i| row_p(refs[i])));
         let (mut a, mut b) = ([[0.0; TILE_R]; TILE_Q], [[0.0; TILE_R]; TILE_Q]);
         tile_generic(&q, &r, pw, &mut a);
         tile_kernel()(&q, &r, pw, &mut b);
@@ -565,7 +596,12 @@ mod tests {
     }
 
     fn scene() -> impl Strategy<Value = (Vec<Box3d>, Vec<Box3d>, Vec<f32>, Vec<f32>, Vec<i64>, Vec<i64>)> {
-        let boxes = |n| prop::collection::vec((0..6u8, 0..6u8, 1..4u8, 0..3u8).prop_map(|(x, y, d, r)| bx(x as f32 * 2.0, y as f32 * 2.0, d as f32, 2.0, r as f32 * 0.4)), n);
+        let boxes = |n| {
+            prop::collection::vec(
+                (0..6u8, 0..6u8, 1..4u8, 0..3u8).prop_map(|(x, y, d, r)| bx(x as f32 * 2.0, y as f32 * 2.0, d as f32, 2.0, r as f32 * 0.4)),
+                n,
+            )
+        };
         (0..12usize, 0..12usize).prop_flat_map(move |(nl, nc)| {
             (
                 boxes(nl),

@@ -91,10 +91,16 @@ impl CellPlan {
     fn check<T>(&self, map_name: &'static str, map: &[T], channels: usize, features: &[T], weights: &[T]) -> Result<()> {
         let k = self.cells.len();
         if map.len() != channels * self.area() {
-            return Err(Error::invalid(map_name, format!("expected {channels} x {} x {} values, got {}", self.height, self.width, map.len())));
+            return Err(Error::invalid(
+                map_name,
+                format!("expected {channels} x {} x {} values, got {}", self.height, self.width, map.len()),
+            ));
         }
         if features.len() != k * channels {
-            return Err(Error::invalid("features", format!("expected {k} rows (one per row/col) of width {channels} (the map's channels), got {} values", features.len())));
+            return Err(Error::invalid(
+                "features",
+                format!("expected {k} rows (one per row/col) of width {channels} (the map's channels), got {} values", features.len()),
+            ));
         }
         if weights.len() != k {
             return Err(Error::invalid("weights", format!("expected {k} weights (one per feature), got {}", weights.len())));
@@ -321,7 +327,13 @@ pub fn lane_dot<T: Real>(a: &[T], b: &[T]) -> T {
 
 /// Backward scatter: `(d features (K, C), d weights (K,))` for `grad_out` `(C, H, W)`
 /// (`d bev` is `grad_out` itself). See the module docs.
-pub fn scatter_backward<T: Real>(grad_out: &[T], channels: usize, plan: &CellPlan, features: &[T], weights: &[T]) -> Result<(Vec<T>, Vec<T>)> {
+pub fn scatter_backward<T: Real>(
+    grad_out: &[T],
+    channels: usize,
+    plan: &CellPlan,
+    features: &[T],
+    weights: &[T],
+) -> Result<(Vec<T>, Vec<T>)> {
     plan.check("grad_out", grad_out, channels, features, weights)?;
     let (k, hw) = (plan.cells.len(), plan.area());
     let mut grad_features = vec![T::default(); k * channels];
@@ -375,7 +387,16 @@ mod tests {
     use proptest::prelude::*;
 
     /// The module docs' formulas as plain loops over `(k, cell, channel)`.
-    fn reference(bev: &[f64], c: usize, h: usize, w: usize, rows: &[f64], cols: &[f64], f: &[f64], wt: &[f64]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    fn reference(
+        bev: &[f64],
+        c: usize,
+        h: usize,
+        w: usize,
+        rows: &[f64],
+        cols: &[f64],
+        f: &[f64],
+        wt: &[f64],
+    ) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
         let mut out = bev.to_vec();
         let g: Vec<f64> = (0..bev.len()).map(|i| ((i * 37 % 11) as f64) - 5.0).collect();
         let (mut gf, mut gw) = (vec![0.0; f.len()], vec![0.0; wt.len()]);

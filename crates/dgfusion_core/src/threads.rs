@@ -89,12 +89,7 @@ fn pool() -> Option<Arc<ThreadPool>> {
     forget_foreign_pool(&mut s);
     if s.pool.is_none() {
         let n = if s.threads > 0 { s.threads } else { default_threads() };
-        s.pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
-            .thread_name(|i| format!("dgfusion-{i}"))
-            .build()
-            .ok()
-            .map(Arc::new);
+        s.pool = rayon::ThreadPoolBuilder::new().num_threads(n).thread_name(|i| format!("dgfusion-{i}")).build().ok().map(Arc::new);
     }
     s.pool.clone()
 }

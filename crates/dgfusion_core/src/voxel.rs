@@ -239,8 +239,7 @@ impl CellMap for WideMap {
 /// `argument` is named in the error when the buffer cannot be allocated.
 fn buffer<T>(len: usize, argument: &'static str) -> Result<Vec<T>> {
     let mut v: Vec<T> = Vec::new();
-    v.try_reserve_exact(len)
-        .map_err(|_| Error::invalid(argument, format!("a buffer of {len} values does not fit in memory")))?;
+    v.try_reserve_exact(len).map_err(|_| Error::invalid(argument, format!("a buffer of {len} values does not fit in memory")))?;
     #[cfg(target_os = "linux")]
     {
         const HUGE: usize = 2 << 20;
@@ -469,12 +468,30 @@ mod tests {
     #[test]
     fn hand_computed() {
         let pts = [
-            0.1, 0.1, 0.1, 1.0, // cell (x4, y4, z1)
-            -1.9, 1.9, -0.9, 2.0, // cell (0, 7, 0)
-            0.2, 0.3, 0.4, 3.0, // same voxel as the first
-            2.0, 0.0, 0.0, 4.0, // x == max: dropped
-            f32::NAN, 0.0, 0.0, 5.0, // non-finite: dropped
-            0.4, 0.4, 0.9, 6.0, // third point of voxel 0: over the cap of 2
+            0.1,
+            0.1,
+            0.1,
+            1.0, // cell (x4, y4, z1)
+            -1.9,
+            1.9,
+            -0.9,
+            2.0, // cell (0, 7, 0)
+            0.2,
+            0.3,
+            0.4,
+            3.0, // same voxel as the first
+            2.0,
+            0.0,
+            0.0,
+            4.0, // x == max: dropped
+            f32::NAN,
+            0.0,
+            0.0,
+            5.0, // non-finite: dropped
+            0.4,
+            0.4,
+            0.9,
+            6.0, // third point of voxel 0: over the cap of 2
         ];
         let grid = VoxelGrid::new(VS, R).unwrap();
         assert_eq!(grid.size(), [8, 8, 2]);

@@ -67,12 +67,20 @@ fn pairwise<'py>(
 }
 
 #[pyfunction]
-fn boxes_iou_bev<'py>(py: Python<'py>, boxes_a: PyReadonlyArray2<'py, f32>, boxes_b: PyReadonlyArray2<'py, f32>) -> PyResult<Bound<'py, PyAny>> {
+fn boxes_iou_bev<'py>(
+    py: Python<'py>,
+    boxes_a: PyReadonlyArray2<'py, f32>,
+    boxes_b: PyReadonlyArray2<'py, f32>,
+) -> PyResult<Bound<'py, PyAny>> {
     pairwise(py, &boxes_a, &boxes_b, iou::try_iou_bev_matrix)
 }
 
 #[pyfunction]
-fn boxes_iou_3d<'py>(py: Python<'py>, boxes_a: PyReadonlyArray2<'py, f32>, boxes_b: PyReadonlyArray2<'py, f32>) -> PyResult<Bound<'py, PyAny>> {
+fn boxes_iou_3d<'py>(
+    py: Python<'py>,
+    boxes_a: PyReadonlyArray2<'py, f32>,
+    boxes_b: PyReadonlyArray2<'py, f32>,
+) -> PyResult<Bound<'py, PyAny>> {
     pairwise(py, &boxes_a, &boxes_b, iou::try_iou_3d_matrix)
 }
 

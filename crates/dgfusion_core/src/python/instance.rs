@@ -43,8 +43,14 @@ fn match_instances<'py>(
     let table = group_table(grouping)?;
     let lb = boxes_from_rows("lidar_boxes", lidar_boxes.as_slice()?, lidar_boxes.shape()[1])?;
     let cb = boxes_from_rows("camera_boxes", camera_boxes.as_slice()?, camera_boxes.shape()[1])?;
-    let lidar = Instances { boxes: &lb, features: lidar_features.as_slice()?, width: lidar_features.shape()[1], labels: lidar_labels.as_slice()? };
-    let camera = Instances { boxes: &cb, features: camera_features.as_slice()?, width: camera_features.shape()[1], labels: camera_labels.as_slice()? };
+    let lidar =
+        Instances { boxes: &lb, features: lidar_features.as_slice()?, width: lidar_features.shape()[1], labels: lidar_labels.as_slice()? };
+    let camera = Instances {
+        boxes: &cb,
+        features: camera_features.as_slice()?,
+        width: camera_features.shape()[1],
+        labels: camera_labels.as_slice()?,
+    };
     let m = py.detach(|| matching::match_instances(&lidar, &camera, iou_threshold, &table))?;
     Ok((
         pairs(py, m.eip)?,
@@ -61,7 +67,13 @@ fn plan(rows: &PyReadonlyArray1<'_, f64>, cols: &PyReadonlyArray1<'_, f64>, heig
 }
 
 #[pyfunction]
-fn four_neighbour_cell_plan<'py>(py: Python<'py>, rows: PyReadonlyArray1<'py, f64>, cols: PyReadonlyArray1<'py, f64>, height: usize, width: usize) -> PyResult<Bound<'py, PyAny>> {
+fn four_neighbour_cell_plan<'py>(
+    py: Python<'py>,
+    rows: PyReadonlyArray1<'py, f64>,
+    cols: PyReadonlyArray1<'py, f64>,
+    height: usize,
+    width: usize,
+) -> PyResult<Bound<'py, PyAny>> {
     let p = plan(&rows, &cols, height, width)?;
     let k = p.cells.len();
     let flat: Vec<i64> = p.cells.into_iter().flatten().collect();

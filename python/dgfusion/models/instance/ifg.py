@@ -108,7 +108,8 @@ class InstanceFeatureGenerator(nn.Module):
     In eval mode the heads skip their dense regression maps (nothing needs them
     without the proposal losses) and decoding evaluates the regression at the
     top-k cells only: the same proposals for a sixth of the heads' convolutions
-    (``convs > 1``) or the regression part of the single conv.
+    (``convs > 1``) or the regression part of the single conv. Both heads are
+    decoded together (:meth:`decode`).
     """
 
     def __init__(self, lidar_channels: int, camera_channels: int, cfg: DGFusionConfig, grid: BevGrid) -> None:
@@ -146,5 +147,8 @@ class InstanceFeatureGenerator(nn.Module):
         return lidar, camera
 
     def _instances(self, bev: torch.Tensor, proposals: Proposals) -> Instances:
-        features = instance_features(bev, proposals.boxes, self.key_samples, self.grid)
+        if len(proposals) == 0 and not torch.is_grad_enabled():  # no samples to take (and no graph to keep)
+            features = bev.new_zeros((0, self.num_key_samples * bev.shape[0]))
+        else:
+            features = instance_features(bev, proposals.boxes, self.key_samples, self.grid)
         return Instances(features, proposals.boxes, proposals.scores, proposals.labels)
