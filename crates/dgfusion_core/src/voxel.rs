@@ -264,6 +264,10 @@ struct Assignment {
     records: Vec<u32>,
 }
 
+/// Voxels per parallel job of the fill, and how many voxels ahead their point rows are prefetched.
+const FILL_CHUNK: usize = 2048;
+const FILL_PREFETCH: usize = 8;
+
 /// How far ahead of the current point the hash slot is prefetched.
 const PREFETCH_DISTANCE: usize = 16;
 
@@ -379,25 +383,35 @@ pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_point
         let stride = max_points.checked_mul(num_features).ok_or_else(too_large)?;
         let mut voxels: Vec<f32> = buffer(m.checked_mul(stride).ok_or_else(too_large)?, "max_points_per_voxel")?;
         let mut coords = vec![0i32; m * 3];
+        let record_len = 1 + slots;
         voxels.spare_capacity_mut()[..m * stride]
-            .par_chunks_mut(stride)
-            .zip(coords.par_chunks_mut(3))
-            .zip(records.par_chunks(1 + slots))
-            .for_each(|((dst, cell), record)| {
-                let c = record[0] as usize;
-                let (filled, empty) = dst.split_at_mut(c * num_features);
-                for (out, &i) in filled.chunks_exact_mut(num_features).zip(&record[1..]) {
-                    let row = &points[i as usize * num_features..(i as usize + 1) * num_features];
-                    for (o, &v) in out.iter_mut().zip(row) {
-                        o.write(v);
+            .par_chunks_mut(stride * FILL_CHUNK)
+            .zip(coords.par_chunks_mut(3 * FILL_CHUNK))
+            .zip(records.par_chunks(record_len * FILL_CHUNK))
+            .for_each(|((dst, cells), records)| {
+                let voxels = dst.chunks_mut(stride).zip(cells.chunks_exact_mut(3)).zip(records.chunks_exact(record_len));
+                for (v, ((dst, cell), record)) in voxels.enumerate() {
+                    // The rows of a voxel lie anywhere in `points` (one per sweep): fetch ahead.
+                    if let Some(ahead) = records.get((v + FILL_PREFETCH) * record_len..(v + FILL_PREFETCH + 1) * record_len) {
+                        for &i in &ahead[1..1 + ahead[0] as usize] {
+                            prefetch_read(points.as_ptr().wrapping_add(i as usize * num_features));
+                        }
                     }
+                    let c = record[0] as usize;
+                    let (filled, empty) = dst.split_at_mut(c * num_features);
+                    for (out, &i) in filled.chunks_exact_mut(num_features).zip(&record[1..]) {
+                        let row = &points[i as usize * num_features..(i as usize + 1) * num_features];
+                        for (o, &x) in out.iter_mut().zip(row) {
+                            o.write(x);
+                        }
+                    }
+                    for o in empty {
+                        o.write(0.0);
+                    }
+                    let first = record[1] as usize;
+                    let ([x, y, z], _) = grid.cell_unchecked(&points[first * num_features..(first + 1) * num_features]);
+                    cell.copy_from_slice(&[z as i32, y as i32, x as i32]);
                 }
-                for o in empty {
-                    o.write(0.0);
-                }
-                let first = record[1] as usize;
-                let ([x, y, z], _) = grid.cell_unchecked(&points[first * num_features..(first + 1) * num_features]);
-                cell.copy_from_slice(&[z as i32, y as i32, x as i32]);
             });
         // SAFETY: the loop above wrote all m * stride values.
         unsafe { voxels.set_len(m * stride) };
