@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -306,8 +307,14 @@ def test_regression_at_the_peaks_equals_the_dense_maps(convs):
         for r, c in ((0, 0), (0, W - 1), (H - 1, 0), (H - 1, W - 1), (0, 7), (5, W - 1), (1, 1)):
             border[:, :, r, c] = 1.0 + r / 10 + c / 1000 + torch.arange(border.shape[1]) / 20  # no tied sigmoids
         d["heatmap"] = s["heatmap"] = border
-    for threshold in (0.0, 0.99):
-        _assert_same_proposals(head.decode(sparse, threshold), decode_reference(head, dense, threshold))
+    # The early exit when the best score is below the threshold: at the best score exactly
+    # one proposal passes, just above it none (the reference decodes everything).
+    best = float(torch.sigmoid(border).max())
+    for threshold in (0.0, 0.99, best, float(np.nextafter(np.float32(best), np.float32(2)))):
+        got, want = head.decode(sparse, threshold), decode_reference(head, dense, threshold)
+        _assert_same_proposals(got, want)
+        if threshold == best:
+            assert sum(len(p) for p in got) >= 1
     head.train()
     if convs > 1:  # training-mode BatchNorm needs the dense maps
         with pytest.raises(ValueError, match="eval-mode BatchNorm"):

@@ -356,7 +356,13 @@ def decode_proposals(
     channels = sum(x.shape[1] for x in logits)
     heat = torch.empty((b, channels, h, w), dtype=torch.float32, device=logits[0].device)
     for x, part in zip(logits, heat.split([x.shape[1] for x in logits], dim=1)):
-        torch.sigmoid(x, out=part)  # concatenation and sigmoid in one pass
+        part.copy_(x.detach())  # one contiguous map of all heads and classes
+    # The global maximum is a peak and sigmoid is monotonic: below the threshold (untrained
+    # heads at gamma 0.7) nothing can pass. The margin covers a rounding difference between
+    # this sigmoid and the vectorised one of the whole map.
+    if float(torch.sigmoid(heat.amax())) < score_threshold - 1e-6:
+        return _no_proposals(heat, b, groups)
+    heat.sigmoid_()
     heat = heat.mul_(heat == local_max(heat, head.nms_kernel))
     class_scores, class_pixels = heat.reshape(b, channels, h * w).topk(min(head.top_k, h * w), dim=2)  # (B, G * n, k)
     k = class_scores.shape[2]
@@ -372,9 +378,8 @@ def decode_proposals(
     shape = (b, groups, tasks, -1)
     scores, slot, rows, cols = scores.view(shape), slot.view(shape), (pixel // w).view(shape), (pixel % w).view(shape)
     keep = ((slot < head.task_sizes.view(1, 1, -1, 1)) & (scores >= score_threshold)).cpu()  # the one host transfer
-    if not keep.any():  # e.g. untrained heads at gamma 0.7: nothing to regress
-        none = Proposals(scores.new_zeros((0, 9)), scores.new_zeros(0), slot.new_zeros(0))
-        return [[none] * b for _ in range(groups)]
+    if not keep.any():  # nothing to regress
+        return _no_proposals(scores, b, groups)
     if all("shared" in pred[0] for pred in preds):
         regression = regression_at_cells(heads, [pred[0]["shared"] for pred in preds], rows, cols)
     else:
@@ -384,6 +389,11 @@ def decode_proposals(
     labels = head.task_label_table.expand(b, groups, -1, -1).gather(3, slot)
     flat = _split_samples(*(t.flatten(0, 1).flatten(1, 2) for t in (boxes, scores, labels, keep)))  # rows (B * G, T * K)
     return [flat[g::groups] for g in range(groups)]
+
+
+def _no_proposals(like: torch.Tensor, samples: int, heads: int) -> list[list[Proposals]]:
+    none = Proposals(like.new_zeros((0, 9), dtype=torch.float32), like.new_zeros(0, dtype=torch.float32), like.new_zeros(0, dtype=torch.int64))
+    return [[none] * samples for _ in range(heads)]
 
 
 def regression_at_cells(
