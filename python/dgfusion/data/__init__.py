@@ -8,7 +8,7 @@ from dgfusion.data.augment import lidar_augmentation, project_points, transform_
 from dgfusion.data.config import AugmentConfig, DataConfig, VoxelConfig
 from dgfusion.data.dataset import NuScenesDataset, load_points
 from dgfusion.data.infos import create_infos, load_infos, sample_info, save_infos, validate_record
-from dgfusion.data.readers import read_legacy_infos, read_mmdet3d_infos
+from dgfusion.data.readers import read_legacy_infos, read_mmdet3d_infos, read_openpcdet_infos
 from dgfusion.data.sampling import cbgs_indices, subset_indices
 
 __all__ = [
@@ -24,6 +24,7 @@ __all__ = [
     "project_points",
     "read_legacy_infos",
     "read_mmdet3d_infos",
+    "read_openpcdet_infos",
     "sample_info",
     "save_infos",
     "subset_indices",

@@ -6,6 +6,10 @@ get these defaults: ``scene_name`` / ``lidar_token`` / tokens ``""``, ``visibili
 velocity 0 with ``velocity_valid`` False where the file has NaN. Every instance of the
 file is kept, in its order.
 
+Readers: :func:`read_mmdet3d_infos` (mmdetection3d v1.x, ``{"metainfo", "data_list"}``),
+:func:`read_legacy_infos` (mmdetection3d v0.x / BEVFusion, ``{"infos": [...]}``) and
+:func:`read_openpcdet_infos` (OpenPCDet's nuScenes files, a plain list).
+
 Paths: a path that contains a ``samples/`` or ``sweeps/`` folder is cut to start
 there (legacy files store ``./data/nuscenes/samples/...``); a bare file name (the
 mmdetection3d v1.x style) gets the folder of its sensor from ``data_prefix`` (the
@@ -305,13 +309,20 @@ def read_legacy_infos(path: str | Path) -> list[dict[str, Any]]:
     content = read_pickle(path)
     if not isinstance(content, dict) or not isinstance(content.get("infos"), list):
         raise ValueError(f"info file {path}: not a legacy info file (no 'infos' list)")
+    return _read_each(content["infos"], f"info file {path}, infos", _legacy_record)
+
+
+def _read_each(raw: list, where: str, parse) -> list[dict[str, Any]]:
+    """``parse(item, where)`` for each item of ``raw``; ``ValueError`` naming ``where[i]`` and a missing field."""
     records = []
-    for i, r in enumerate(content["infos"]):
-        where = f"info file {path}, infos[{i}]"
+    for i, r in enumerate(raw):
+        here = f"{where}[{i}]"
+        if not isinstance(r, dict):
+            raise ValueError(f"{here}: expected a dict, got a {type(r).__name__}")
         try:
-            records.append(_legacy_record(r, where))
+            records.append(parse(r, here))
         except KeyError as exc:
-            raise ValueError(f"{where}: missing field {exc.args[0]!r}") from None
+            raise ValueError(f"{here}: missing field {exc.args[0]!r}") from None
     return records
 
 
@@ -332,29 +343,12 @@ def _legacy_record(r: dict, where: str) -> dict:
         }
         for sw in r.get("sweeps", [])
     ]
-    cams = {}
-    for name in CAMERA_NAMES:
-        cam = r.get("cams", {}).get(name)
-        if cam is None:
-            continue
-        camera2lidar = _rigid(cam["sensor2lidar_rotation"], cam["sensor2lidar_translation"])
-        intrinsics = np.asarray(cam["cam_intrinsic"] if "cam_intrinsic" in cam else cam["camera_intrinsics"], dtype=np.float64)
-        cams[name] = {
-            "path": relative_path(cam["data_path"]),
-            "intrinsics": intrinsics,
-            "camera2lidar": camera2lidar,
-            "lidar2image": lidar_to_image(intrinsics, camera2lidar),
-            "timestamp": float(cam["timestamp"]) * 1e-6,
-            "sample_data_token": cam.get("sample_data_token", ""),
-        }
     names = [str(n) for n in r.get("gt_names", [])]
     m = len(names)
     boxes = np.asarray(r.get("gt_boxes", np.zeros((0, 7))), dtype=np.float64).reshape(-1, 7)
     if boxes.shape[0] != m:
         raise ValueError(f"{where}: {boxes.shape[0]} gt_boxes for {m} gt_names")
     velocity, velocity_valid = _velocity(r.get("gt_velocity", np.full((m, 2), np.nan)), m)
-    num_lidar = np.asarray(r.get("num_lidar_pts", np.full(m, -1)), dtype=np.int64)
-    num_radar = np.asarray(r.get("num_radar_pts", np.full(m, -1)), dtype=np.int64)
     record = {
         "token": r["token"],
         "scene_name": r.get("scene_name", ""),
@@ -364,11 +358,141 @@ def _legacy_record(r: dict, where: str) -> dict:
         "lidar2ego": pose_matrix(r["lidar2ego_translation"], r["lidar2ego_rotation"]),
         "ego2global": pose_matrix(r["ego2global_translation"], r["ego2global_rotation"]),
         "sweeps": sweeps,
-        "cams": cams,
-        "gt_labels": np.array([CLASS_TO_LABEL.get(n, -1) for n in names], dtype=np.int64),
+        "cams": _sensor2lidar_cams(r.get("cams")),
+        "gt_labels": _name_labels(names),
         "gt_names": names,
-        "num_lidar_pts": num_lidar,
-        "num_radar_pts": num_radar,
-        "valid_flag": np.asarray(r.get("valid_flag", (np.maximum(num_lidar, 0) + np.maximum(num_radar, 0)) > 0), dtype=bool),
+        **_point_counts(r, m),
     }
     return _finish(record, legacy_to_boxes(boxes), velocity, velocity_valid, where)
+
+
+def _sensor2lidar_cams(cams: dict | None) -> dict[str, dict]:
+    """Our ``cams`` from mmdetection3d v0.x / BEVFusion / OpenPCDet camera dicts.
+
+    Those hold ``sensor2lidar_rotation`` / ``_translation`` (``p_lidar = R p + t``, through
+    the global frame), ``cam_intrinsic`` (BEVFusion and OpenPCDet: ``camera_intrinsics``),
+    ``data_path`` and ``timestamp`` in microseconds.
+    """
+    out = {}
+    for name in CAMERA_NAMES:
+        cam = (cams or {}).get(name)
+        if cam is None:
+            continue
+        camera2lidar = _rigid(cam["sensor2lidar_rotation"], cam["sensor2lidar_translation"])
+        intrinsics = np.asarray(cam["cam_intrinsic"] if "cam_intrinsic" in cam else cam["camera_intrinsics"], dtype=np.float64)
+        out[name] = {
+            "path": relative_path(cam["data_path"]),
+            "intrinsics": intrinsics,
+            "camera2lidar": camera2lidar,
+            "lidar2image": lidar_to_image(intrinsics, camera2lidar),
+            "timestamp": float(cam["timestamp"]) * 1e-6,
+            "sample_data_token": cam.get("sample_data_token", ""),
+        }
+    return out
+
+
+def _name_labels(names: list[str]) -> np.ndarray:
+    """Our labels of detection class names (-1 for any other name)."""
+    return np.array([CLASS_TO_LABEL.get(n, -1) for n in names], dtype=np.int64)
+
+
+def _point_counts(r: dict, m: int) -> dict[str, np.ndarray]:
+    """``num_lidar_pts`` / ``num_radar_pts`` (-1 when absent) and ``valid_flag`` (the file's, else counts > 0)."""
+    num_lidar = np.asarray(r.get("num_lidar_pts", np.full(m, -1)), dtype=np.int64).reshape(-1)
+    num_radar = np.asarray(r.get("num_radar_pts", np.full(m, -1)), dtype=np.int64).reshape(-1)
+    computed = (np.maximum(num_lidar, 0) + np.maximum(num_radar, 0)) > 0 if len(num_lidar) == len(num_radar) else np.ones(m, bool)
+    return {
+        "num_lidar_pts": num_lidar,
+        "num_radar_pts": num_radar,
+        "valid_flag": np.asarray(r.get("valid_flag", computed), dtype=bool).reshape(-1),
+    }
+
+
+# A keyframe time above this is in microseconds (OpenPCDet writes seconds; 1e12 s is 30,000 years).
+MICROSECONDS_ABOVE = 1e12
+
+
+def read_openpcdet_infos(path: str | Path) -> list[dict[str, Any]]:
+    """Reads an OpenPCDet nuScenes info pickle (``create_nuscenes_info``): a plain list of dicts.
+
+    Per sample (``pcdet/datasets/nuscenes/nuscenes_utils.py``, ``fill_trainval_infos``):
+    ``lidar_path`` and ``token``; ``timestamp`` in seconds (a value above
+    :data:`MICROSECONDS_ABOVE` is read as microseconds); ``ref_from_car`` = inverse of
+    LiDAR -> ego and ``car_from_global`` = inverse of ego -> global (4 x 4); ``sweeps``
+    with ``lidar_path``, ``sample_data_token``, ``transform_matrix`` (sweep LiDAR ->
+    keyframe LiDAR through the global frame) and ``time_lag`` (seconds); with
+    ``with_cam``, ``cams`` as in legacy files (see :func:`_sensor2lidar_cams`). Annotated
+    splits add ``gt_boxes`` ``(N, 9)`` ``[x, y, z, l, w, h, yaw, vx, vy]`` already in our
+    convention (LiDAR frame, z centre, velocity NaN where unknown), ``gt_names``
+    (``"ignore"`` outside the 10 classes: read as ``"other"``), ``gt_boxes_token``,
+    ``num_lidar_pts`` and ``num_radar_pts``; OpenPCDet has already dropped the boxes with
+    no LiDAR and no radar point.
+
+    OpenPCDet pads ``sweeps`` to ``max_sweeps - 1`` entries: a scene's first keyframe gets
+    itself (``transform_matrix`` None), later ones repeat their oldest sweep. Neither is
+    an earlier frame, so both are left out. No ``scene_name``, LiDAR token, visibility or
+    attributes: the module defaults.
+    """
+    content = read_pickle(path)
+    if not isinstance(content, list):
+        kind = type(content).__name__
+        raise ValueError(f"info file {path}: not an OpenPCDet nuScenes info file (expected a list of dicts, got a {kind})")
+    return _read_each(content, f"info file {path}, list", _openpcdet_record)
+
+
+def _matrix(value, where: str, field: str) -> np.ndarray:
+    """A finite ``(4, 4)`` float64 matrix, else ``ValueError`` naming ``field``."""
+    m = np.asarray(value, dtype=np.float64) if value is not None else np.zeros(0)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise ValueError(f"{where}: {field} must be a finite 4x4 matrix, got shape {m.shape}")
+    return m
+
+
+def _openpcdet_sweeps(raw: list, where: str) -> list[dict]:
+    sweeps, seen = [], set()
+    for j, sw in enumerate(raw):
+        if sw["transform_matrix"] is None:  # the keyframe itself: padding at a scene start
+            continue
+        key = sw.get("sample_data_token") or sw["lidar_path"]
+        if key in seen:  # padding: the oldest sweep again
+            continue
+        seen.add(key)
+        sweeps.append(
+            {
+                "path": relative_path(sw["lidar_path"]),
+                "sensor2lidar": _matrix(sw["transform_matrix"], where, f"sweeps[{j}].transform_matrix"),
+                "time_lag": float(sw["time_lag"]),
+            }
+        )
+    return sweeps
+
+
+def _openpcdet_record(r: dict, where: str) -> dict:
+    key_time = float(r["timestamp"])
+    key_time = key_time * 1e-6 if abs(key_time) > MICROSECONDS_ABOVE else key_time
+    names = ["other" if n == "ignore" else n for n in map(str, r.get("gt_names", []))]
+    m = len(names)
+    boxes = np.asarray(r.get("gt_boxes", np.zeros((0, 9))), dtype=np.float64)
+    if boxes.size == 0:
+        boxes = boxes.reshape(0, 9)
+    if boxes.ndim != 2 or boxes.shape[1] != 9:
+        raise ValueError(f"{where}: gt_boxes has shape {boxes.shape}, expected (N, 9) [x, y, z, l, w, h, yaw, vx, vy]")
+    if boxes.shape[0] != m:
+        raise ValueError(f"{where}: {boxes.shape[0]} gt_boxes for {m} gt_names")
+    velocity, velocity_valid = _velocity(boxes[:, 7:9], m)
+    record = {
+        "token": str(r["token"]),
+        "scene_name": "",
+        "timestamp": key_time,
+        "lidar_token": "",
+        "lidar_path": relative_path(r["lidar_path"]),
+        "lidar2ego": np.linalg.inv(_matrix(r["ref_from_car"], where, "ref_from_car")),
+        "ego2global": np.linalg.inv(_matrix(r["car_from_global"], where, "car_from_global")),
+        "sweeps": _openpcdet_sweeps(r.get("sweeps") or [], where),
+        "cams": _sensor2lidar_cams(r.get("cams")),
+        "gt_labels": _name_labels(names),
+        "gt_names": names,
+        **_point_counts(r, m),
+        "ann_tokens": [str(t) for t in r.get("gt_boxes_token", [""] * m)],
+    }
+    return _finish(record, boxes[:, :7], velocity, velocity_valid, where)
