@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from dgfusion.data import create_infos, read_openpcdet_infos
-from dgfusion.data.infos import RECORD_KEYS
+from dgfusion.data.infos import RECORD_KEYS, load_infos
 
 VERSION = "v1.0-mini"
 MAX_SWEEPS = 11  # OpenPCDet's max_sweeps: 10 entries, a scene's first keyframe (9 earlier scans) padded
@@ -181,6 +181,9 @@ def test_records_equal_ours(synthetic, openpcdet, tmp_path):
         assert 0 < len(got["gt_boxes"]) < len(want["gt_boxes"])  # the file lacks the boxes without points
         assert got["lidar_path"].startswith("samples/LIDAR_TOP/")
         assert [s["path"] for s in got["sweeps"]] == [s["lidar_path"] for s in raw["sweeps"][: len(want["sweeps"])]]
+    # load_infos (behind --infos) recognises the plain list.
+    for got, want in zip(load_infos(_write(tmp_path, openpcdet, "again.pkl")), read):
+        assert_same_record(got, want)
 
 
 def test_read_boxes_reproduce_num_lidar_pts(synthetic, openpcdet, tmp_path):

@@ -401,7 +401,8 @@ def save_infos(infos: list[dict], out_path: str | Path, metadata: dict | None = 
 
 
 def load_infos(path: str | Path) -> list[dict[str, Any]]:
-    """Reads an info file: ours, mmdetection3d v1.x (``data_list``) or legacy (``infos``).
+    """Reads an info file: ours, mmdetection3d v1.x (``data_list``), legacy (``infos``) or
+    OpenPCDet's (a plain list).
 
     Raises ``FileNotFoundError`` for a missing file and ``ValueError`` naming the file
     when it is not a pickle or has none of the known layouts.
@@ -411,6 +412,8 @@ def load_infos(path: str | Path) -> list[dict[str, Any]]:
     content = readers.read_pickle(path)
     if isinstance(content, dict) and "data_list" in content:
         return readers.read_mmdet3d_infos(path)
+    if isinstance(content, list):
+        return readers.read_openpcdet_infos(path)
     if isinstance(content, dict) and isinstance(content.get("infos"), list):
         if content.get("metadata", {}).get("format") != INFO_FORMAT:
             return readers.read_legacy_infos(path)
@@ -421,7 +424,7 @@ def load_infos(path: str | Path) -> list[dict[str, Any]]:
             validate_record(record, f"info file {path}, infos[{i}]")
         return content["infos"]
     kind = type(content).__name__ + (f" with keys {sorted(content)[:8]}" if isinstance(content, dict) else "")
-    raise ValueError(f"info file {path}: expected a dict with 'infos' or 'data_list', got a {kind}")
+    raise ValueError(f"info file {path}: expected a dict with 'infos' or 'data_list', or a list, got a {kind}")
 
 
 # ----------------------------------------------------------------------------- CLI

@@ -36,14 +36,14 @@ STAGES = 6
 class DemoSettings:
     """What the demo does; the defaults fit the 10-minute budget on 2 CPU cores."""
 
-    scenes: int = 3
+    scenes: int = 6
     samples_per_scene: int = 4
-    steps: int = 40
+    steps: int = 300
     chunk_steps: int = 10
     time_budget: float = 540.0  # seconds for the whole demo
     reserve: float = 100.0  # seconds kept for evaluation, profile, pictures and report
     batch_size: int = 1
-    lr: float = 1.0e-3
+    lr: float = 2.0e-3
     warmup_steps: int = 5
     profile_repeats: int = 3
     profile_warmup: int = 1
