@@ -406,14 +406,28 @@ unsafe fn tile_avx512(q: &[&[f32]; TILE_Q], r: &[&[f32]; TILE_R], pw: usize, out
         }
     }
     for (o, acc_q) in out.iter_mut().zip(acc.chunks_exact(TILE_R)) {
-        for (v, &x) in o.iter_mut().zip(acc_q) {
-            // The steps of `reduce_lanes` on registers: lanes l + 8, l + 4, l + 2, l + 1.
-            let s8 = _mm256_add_ps(_mm512_castps512_ps256(x), _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(x), 1)));
-            let s4 = _mm_add_ps(_mm256_castps256_ps128(s8), _mm256_extractf128_ps(s8, 1));
-            let s2 = _mm_add_ps(s4, _mm_movehl_ps(s4, s4));
-            *v = _mm_cvtss_f32(_mm_add_ss(s2, _mm_shuffle_ps(s2, s2, 1)));
-        }
+        *o = reduce4_avx512(acc_q.try_into().unwrap());
     }
+}
+
+/// [`reduce_lanes`] of four vectors at once: each step adds the same lane pairs, for all
+/// four in one register (128-bit block `i` of a step's result belongs to vector `i`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn reduce4_avx512(x: &[std::arch::x86_64::__m512; 4]) -> [f32; 4] {
+    use std::arch::x86_64::*;
+    // s8 = lanes l + (l + 8): blocks 0-1 of a vector plus its blocks 2-3; [s8(a), s8(b)] per register.
+    let ab = _mm512_add_ps(_mm512_shuffle_f32x4(x[0], x[1], 0x44), _mm512_shuffle_f32x4(x[0], x[1], 0xEE));
+    let cd = _mm512_add_ps(_mm512_shuffle_f32x4(x[2], x[3], 0x44), _mm512_shuffle_f32x4(x[2], x[3], 0xEE));
+    // s4 = s8 lanes l + (l + 4): block 0 plus block 1 of each s8; block i is vector i.
+    let s4 = _mm512_add_ps(_mm512_shuffle_f32x4(ab, cd, 0x88), _mm512_shuffle_f32x4(ab, cd, 0xDD));
+    // s2 = lanes l + (l + 2), then lane 0 + lane 1, within each block.
+    let s2 = _mm512_add_ps(s4, _mm512_permute_ps(s4, 0xEE));
+    let s1 = _mm512_add_ps(s2, _mm512_permute_ps(s2, 0x55));
+    let mut lanes = [0.0f32; 16];
+    // SAFETY: `lanes` holds 16 floats.
+    unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), s1) };
+    [lanes[0], lanes[4], lanes[8], lanes[12]]
 }
 
 #[cfg(target_arch = "x86_64")]
