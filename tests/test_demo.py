@@ -33,6 +33,9 @@ def test_quick_demo_writes_the_report(tmp_path, capsys):
         assert (out / "eval" / name / "metrics_summary.json").is_file()
         steps = [json.loads(line) for line in (out / "work" / name / "log.jsonl").read_text().splitlines()]
         assert max(r["step"] for r in steps if r.get("kind") == "step") == 2
+        # Two chunks of one step, and only the newest checkpoint kept beside the latest.pth link.
+        kept = sorted(p.name for p in (out / "work" / name).glob("*.pth"))
+        assert kept == ["latest.pth", "step_2.pth"], kept
     profile = json.loads((out / "profile" / "profile.json").read_text())
     assert profile["ratio"] > 0 and profile["models"]["dgfusion"]["stages_ms"]["ifg"] > 0
     # The runs compare with the command the report suggests.

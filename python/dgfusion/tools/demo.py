@@ -39,7 +39,7 @@ class DemoSettings:
     scenes: int = 6
     samples_per_scene: int = 4
     steps: int = 300
-    chunk_steps: int = 10
+    chunk_steps: int = 25
     time_budget: float = 540.0  # seconds for the whole demo
     reserve: float = 100.0  # seconds kept for evaluation, profile, pictures and report
     batch_size: int = 1
@@ -148,6 +148,14 @@ def _camera_size(model_size) -> tuple[int, int]:
     return (int(round(h * 1.5)), int(w))
 
 
+def _prune_checkpoints(work_dir: Path, keep: Path) -> None:
+    """Deletes the checkpoints that ``keep`` (the one ``latest.pth`` points to) supersedes:
+    the chunks would otherwise leave one file per chunk and epoch."""
+    for path in work_dir.glob("*.pth"):
+        if path.name != "latest.pth" and path.resolve() != keep.resolve():
+            path.unlink()
+
+
 def _train_both(configs: dict, data_root: Path, work: Path, s: DemoSettings, progress: _Progress) -> dict:
     """Trains the models in alternating chunks until ``s.steps`` or the time budget; same steps for both."""
     from dgfusion.engine.train import train
@@ -167,6 +175,7 @@ def _train_both(configs: dict, data_root: Path, work: Path, s: DemoSettings, pro
             result = train(cfg, data_root, t["work_dir"], resume=done > 0, epochs=10_000, stop_at_step=target,
                            progress=s.progress, device=s.device)
             t.update(steps=result.step, checkpoint=result.checkpoint)
+            _prune_checkpoints(t["work_dir"], Path(result.checkpoint))
             t["seconds"] += time.perf_counter() - start
             t["losses"] += list(result.losses)
         done = target
