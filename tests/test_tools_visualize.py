@@ -125,3 +125,33 @@ def test_command_draws_curves_of_work_dirs(tmp_path, capsys):
     assert capsys.readouterr().out.strip().endswith("curves.png")
     _assert_png(tmp_path / "pics" / "curves.png")
     assert main(["visualize", "--out", str(tmp_path / "none")]) == 2  # nothing asked: a one-line error
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    from dgfusion.configs import get_config
+    from dgfusion.data.synthetic import make_dataset
+
+    h, w = get_config("dgfusion_small").data.image_size
+    return make_dataset(tmp_path_factory.mktemp("vis"), scenes=2, samples_per_scene=2, seed=4, objects_per_scene=20,
+                        image_size=(int(round(1.5 * h)), w), azimuth_steps=540, sweep_azimuth_steps=180)
+
+
+def test_sample_pictures_with_overridden_dgfusion_thresholds(tiny_root, tmp_path, monkeypatch):
+    """``--gamma``/``--eta`` reach the model: eta 0 pairs every LiDAR instance (IoU >= 0 always
+    holds), eta above 1 pairs none (IoU <= 1); the baseline has no thresholds to override."""
+    import dgfusion.tools.visualize as visualize
+    from dgfusion.cli import main
+
+    drawn = []
+    real = visualize.draw_pairs
+    monkeypatch.setattr(visualize, "draw_pairs", lambda path, matches, *a: drawn.append(matches) or real(path, matches, *a))
+    torch.manual_seed(0)
+    for eta in ("0", "1.01"):
+        out = tmp_path / f"eta{eta}"
+        args = ["visualize", "dgfusion_small", "--data-root", str(tiny_root), "--gamma", "0", "--eta", eta, "--out", str(out)]
+        assert main(args) == 0
+        assert (out / "pairs.png").read_bytes()[:4] == b"\x89PNG"
+    assert len(drawn[0].lidar_scores) > 0 and len(drawn[0].eip) > 0
+    assert len(drawn[1].eip) == len(drawn[1].c_hip) == len(drawn[1].l_hip) == 0
+    assert main(["visualize", "bevfusion_small", "--data-root", str(tiny_root), "--eta", "0.3", "--out", str(tmp_path)]) == 2

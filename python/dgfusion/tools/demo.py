@@ -30,6 +30,8 @@ import torch
 MODELS = ("bevfusion_small", "dgfusion_small")
 LABELS = {"bevfusion_small": "BEVFusion", "dgfusion_small": "DGFusion"}
 STAGES = 6
+# DGFusion's thresholds for the second instance-pair picture (the first uses the config's).
+PAIRS_PICTURE_THRESHOLDS = {"gamma": 0.0, "eta": 0.3}
 
 
 @dataclass
@@ -227,11 +229,13 @@ def _pictures(configs: dict, trained: dict, data_root: Path, out: Path, s: DemoS
             pictures[path.stem] = path
     counts = profile["models"]["dgfusion"].get("counts", {})
     if not counts.get("LiDAR instances") or not counts.get("camera instances"):
-        # After a short training no proposal reaches gamma: show the matching of the same weights with gamma 0.
+        # After a short training no proposal reaches gamma 0.7 and few proposal boxes overlap
+        # at eta 0.7: show the matching of the same weights with relaxed thresholds.
+        relaxed = ", ".join(f"{k} {v:g}" for k, v in PAIRS_PICTURE_THRESHOLDS.items())
         for path in visualize_sample(configs["dgfusion_small"], trained["dgfusion_small"]["checkpoint"], data_root, out,
-                                     split="val", index=0, device=s.device, prefix="dgfusion_small_gamma0_",
-                                     kinds=("pairs",), gamma=0.0):
-            pictures["dgfusion_small_pairs (gamma 0 for the picture only)"] = path
+                                     split="val", index=0, device=s.device, prefix="dgfusion_small_relaxed_",
+                                     kinds=("pairs",), **PAIRS_PICTURE_THRESHOLDS):
+            pictures[f"dgfusion_small_pairs ({relaxed} for the picture only)"] = path
     return pictures
 
 

@@ -289,6 +289,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--index", type=int, default=0, help="sample index in the split (default: 0)")
     parser.add_argument("--score-threshold", type=float, default=0.3, help="hide predictions below this score")
     parser.add_argument("--work-dir", action="append", default=[], help="draw the training curves of this work dir (repeatable)")
+    parser.add_argument("--gamma", type=float, help="DGFusion: override the proposal score threshold for the pictures")
+    parser.add_argument("--eta", type=float, help="DGFusion: override DIPM's stage-1 IoU threshold for the pictures")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--out", default="visualize_out", help="folder for the PNGs (default: visualize_out)")
 
@@ -306,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError("visualize: --data-root is needed to draw a sample")
             written += visualize_sample(
                 args.config, args.checkpoint, args.data_root, out, infos=args.infos, split=args.split,
-                index=args.index, score_threshold=args.score_threshold, device=args.device,
+                index=args.index, score_threshold=args.score_threshold, device=args.device, gamma=args.gamma, eta=args.eta,
             )
         if not written:
             raise ValueError("visualize: give CONFIG (and --data-root) for sample pictures, or --work-dir for curves")
@@ -331,13 +333,15 @@ def visualize_sample(
     prefix: str = "",
     kinds: Sequence[str] = ("bev", "cameras", "pairs"),
     gamma: float | None = None,
+    eta: float | None = None,
 ) -> list[Path]:
     """Runs the detector of ``config`` on sample ``index`` of ``split`` and draws it.
 
     Writes those of ``{prefix}bev.png``, ``{prefix}cameras.png`` and (DGFusion)
     ``{prefix}pairs.png`` named in ``kinds`` into ``out_dir``; returns their paths.
-    ``gamma`` overrides DGFusion's proposal score threshold (to see the matching
-    of a model whose proposals are not yet confident).
+    ``gamma`` and ``eta`` override DGFusion's proposal score threshold and DIPM's
+    stage-1 IoU threshold (to see the matching of a model whose proposals are not
+    yet confident or not yet well placed).
     """
     import copy
 
@@ -345,10 +349,12 @@ def visualize_sample(
     from dgfusion.engine.data import build_dataset
 
     cfg = copy.deepcopy(config) if isinstance(config, DetectorConfig) else load_config(config)
-    if gamma is not None:
+    for name, value in (("gamma", gamma), ("eta", eta)):
+        if value is None:
+            continue
         if cfg.dgfusion is None:
-            raise ValueError(f"visualize: gamma given but config {cfg.name!r} is not DGFusion")
-        cfg.dgfusion.gamma = float(gamma)
+            raise ValueError(f"visualize: {name} given but config {cfg.name!r} is not DGFusion")
+        setattr(cfg.dgfusion, name, float(value))
     dataset = build_dataset(cfg, data_root, infos, split=split, training=False)
     if not 0 <= index < len(dataset):
         raise ValueError(f"visualize: --index {index} out of range (split {split!r} has {len(dataset)} samples)")
