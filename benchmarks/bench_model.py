@@ -5,10 +5,12 @@ Goal: DGFusion's forward at most 1.10x the baseline's (the paper: 219.9 / 139.6 
 that config with ``dgfusion = None``) and run the same synthetic sample, in
 alternation, in this process; see :mod:`dgfusion.tools.profile` for the method.
 
-Two loads of the instance modules are measured, since untrained weights let
-almost no proposal pass the paper's ``gamma = 0.7``:
+Three loads of the instance modules are measured, since untrained weights let
+no proposal pass the paper's ``gamma = 0.7``:
 
 - ``gamma 0.7``: the paper's threshold (with untrained weights: the empty-match path);
+- ``gamma 0``, 5 proposals per task: 30 instances per modality, a trained model's
+  load on a nuScenes-like frame;
 - ``gamma 0``: every proposal becomes an instance (the upper bound of the work IFG,
   DIPM, PGIE and IGPE can get).
 
@@ -25,6 +27,9 @@ from pathlib import Path
 import torch
 
 GOAL_RATIO = 1.10
+# Proposals per task of the middle load: 30 instances per modality, about what a trained
+# head keeps above gamma 0.7 in a nuScenes frame (~30-40 annotated objects).
+TYPICAL_PER_TASK = 5
 PAPER_RATIO = 219.9 / 139.6
 
 
@@ -46,15 +51,22 @@ def main(argv: list[str] | None = None) -> list[dict]:
         root = Path(tmp) / "data"
         make_dataset(root, scenes=2, samples_per_scene=2, seed=0, image_size=(2 * h, 2 * w))
         dataset = build_dataset(cfg, root, None, split="val", training=False, work_dir=Path(tmp))
-        for gamma in (cfg.dgfusion.gamma, 0.0):
-            cfg.dgfusion.gamma = gamma
+        per_task = cfg.dgfusion.proposals_per_task
+        tasks = len(cfg.dgfusion.proposal_tasks)
+        loads = [
+            (f"gamma {cfg.dgfusion.gamma:g} (paper)", cfg.dgfusion.gamma, per_task),
+            (f"gamma 0, {TYPICAL_PER_TASK * tasks} instances per modality", 0.0, TYPICAL_PER_TASK),
+            (f"gamma 0, {per_task * tasks} instances per modality", 0.0, per_task),
+        ]
+        for load, gamma, k in loads:
+            cfg.dgfusion.gamma, cfg.dgfusion.proposals_per_task = gamma, k
             torch.manual_seed(0)
             result = profile_pair(cfg, dataset, device=args.device, repeats=repeats, warmup=warmup, data_repeats=1)
-            print(f"\n## {cfg.name}, gamma {gamma:g}\n")
+            print(f"\n## {cfg.name}, {load}\n")
             print(to_markdown(result))
             models = result["models"]
             rows.append({
-                "benchmark": f"model forward, gamma {gamma:g}",
+                "benchmark": f"model forward, {load}",
                 "config": cfg.name,
                 "device": result["device"],
                 "baseline_ms": models["baseline"]["total_ms"],
