@@ -391,7 +391,7 @@ fn tile_kernel() -> TileKernel {
 #[target_feature(enable = "avx512f")]
 unsafe fn tile_avx512(q: &[&[f32]; TILE_Q], r: &[&[f32]; TILE_R], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
     use std::arch::x86_64::*;
-    assert!(q.iter().chain(r).all(|row| row.len() == pw) && pw % LANES == 0);
+    assert!(q.iter().chain(r).all(|row| row.len() == pw) && pw.is_multiple_of(LANES));
     let (qp, rp): ([*const f32; TILE_Q], [*const f32; TILE_R]) = (q.map(<[f32]>::as_ptr), r.map(<[f32]>::as_ptr));
     // Flat accumulators with constant indices after unrolling, so they all stay in registers.
     let mut acc = [_mm512_setzero_ps(); TILE_Q * TILE_R];
@@ -473,6 +473,7 @@ mod tests {
         Box3d { x, y, z: 0.0, dx, dy, dz: 1.5, yaw }
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn run(lb: &[Box3d], cb: &[Box3d], lf: &[f32], cf: &[f32], w: usize, ll: &[i64], cl: &[i64], thr: f32, s: Grouping) -> Result<Matches> {
         let lidar = Instances { boxes: lb, features: lf, width: w, labels: ll };
         let camera = Instances { boxes: cb, features: cf, width: w, labels: cl };
@@ -609,6 +610,7 @@ mod tests {
         }
     }
 
+    #[allow(clippy::type_complexity)]
     fn scene() -> impl Strategy<Value = (Vec<Box3d>, Vec<Box3d>, Vec<f32>, Vec<f32>, Vec<i64>, Vec<i64>)> {
         let boxes = |n| {
             prop::collection::vec(

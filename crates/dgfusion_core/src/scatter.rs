@@ -387,6 +387,7 @@ mod tests {
     use proptest::prelude::*;
 
     /// The module docs' formulas as plain loops over `(k, cell, channel)`.
+    #[allow(clippy::too_many_arguments)]
     fn reference(
         bev: &[f64],
         c: usize,
