@@ -315,7 +315,7 @@ def render(camera: Camera, surfaces: Surfaces, ground_z: float, street_pose: np.
     h, w = camera.size
     dirs = camera.dirs
     ray, box = _camera_pairs(camera, surfaces.box)
-    hits, hit_ray, hit_box = nearest(dirs, ray, surfaces.box, box, h * w)
+    hits, _, hit_box = nearest(dirs, ray, surfaces.box, box, h * w)
     obj = surfaces.object_index
     projected = np.bincount(obj[hit_box][obj[hit_box] >= 0], minlength=num_objects)[:num_objects]
     vis_obj = obj[np.maximum(hits.box, 0)]

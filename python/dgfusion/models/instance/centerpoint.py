@@ -42,9 +42,6 @@ class Proposals:
     def __len__(self) -> int:
         return int(self.boxes.shape[0])
 
-    def select(self, keep: torch.Tensor) -> "Proposals":
-        return Proposals(self.boxes[keep], self.scores[keep], self.labels[keep])
-
 
 @dataclass
 class TaskTargets:
