@@ -366,9 +366,12 @@ def test_convs_follow_the_input_layout():
     for kernel, padding in ((1, 0), (3, 1)):
         x = torch.randn(2, 6, 5, 7, generator=gen)
         weight, bias = torch.randn(4, 6, kernel, kernel, generator=gen), torch.randn(4, generator=gen)
-        want = torch.nn.functional.conv2d(x, weight, bias, padding=padding)
-        for layout in (torch.contiguous_format, torch.channels_last):
-            torch.testing.assert_close(conv2d(x.contiguous(memory_format=layout), weight, bias, padding), want)
+        for b in (bias, None):
+            want = torch.nn.functional.conv2d(x, weight, b, padding=padding)
+            for layout in (torch.contiguous_format, torch.channels_last):
+                got = conv2d(x.contiguous(memory_format=layout), weight, b, padding)
+                torch.testing.assert_close(got, want)
+                assert got.is_contiguous(memory_format=layout)  # the input's layout is kept
 
 
 def test_ifg_shapes_and_gamma_filter():
