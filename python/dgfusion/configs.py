@@ -124,8 +124,8 @@ def dgfusion_paper() -> DetectorConfig:
 def dgfusion_small() -> DetectorConfig:
     """``bevfusion_small`` plus DGFusion with the paper's thresholds and losses and CPU-sized
     proposal heads: a 1x1 shared conv to 8 channels (CenterPoint: 3x3 to 64), one 3x3 conv
-    per branch (CenterPoint: two), 20 boxes per task: the choice that keeps DGFusion within
-    1.1x the baseline's CPU latency (``benchmarks/bench_model.py``).
+    per branch (CenterPoint: two), 20 boxes per task, to keep the instance modules' CPU
+    overhead small (``benchmarks/bench_model.py`` measures it).
 
     With gamma 0.7 the untrained heads (scores near 0.1) give no proposals early in
     training, so EIP is empty and ``L_Cos`` uses its historical maximum, as the paper

@@ -190,8 +190,6 @@ fn best_camera_above(lidar: &[Box3d], camera: &[Box3d], threshold: f32) -> Vec<(
     order.sort_unstable_by(|&a, &b| ac[a][0].total_cmp(&ac[b][0]));
     let x_min: Vec<f64> = order.iter().map(|&j| ac[j][0]).collect();
     let widest = ac.iter().map(|b| b[2] - b[0]).fold(0.0f64, f64::max);
-    let area = |b: &Box3d| (b.dx as f64).abs() * (b.dy as f64).abs();
-    let (area_l, area_c): (Vec<f64>, Vec<f64>) = (lidar.iter().map(area).collect(), camera.iter().map(area).collect());
     let floor = threshold as f64 - 1e-6;
     let row = |i: usize| {
         let a = &al[i];
@@ -202,8 +200,9 @@ fn best_camera_above(lidar: &[Box3d], camera: &[Box3d], threshold: f32) -> Vec<(
             let b = &ac[j];
             if b[2] >= a[0] && b[1] <= a[3] && a[1] <= b[3] {
                 let overlap = (a[2].min(b[2]) - a[0].max(b[0])) * (a[3].min(b[3]) - a[1].max(b[1]));
-                let inter = overlap.min(area_l[i].min(area_c[j]));
-                if inter < floor * (area_l[i] + area_c[j] - inter) {
+                let (area_l, area_c) = (rl[i].area(), rc[j].area());
+                let inter = overlap.min(area_l.min(area_c));
+                if inter < floor * (area_l + area_c - inter) {
                     continue;
                 }
                 let v = iou::iou_rect(&rl[i], &rc[j]);

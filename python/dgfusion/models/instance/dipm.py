@@ -53,12 +53,6 @@ class DifficultyAwarePairMatcher:
         def cpu(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
             return t.detach().to("cpu", dtype)
 
-        if len(lidar) == 0 and len(camera) == 0:  # nothing to match (e.g. no proposal passed gamma)
-            pairs, values = torch.zeros((0, 2), dtype=torch.int64), torch.zeros(0)
-            return SampleMatches(
-                pairs, pairs, pairs, values, values, values, torch.zeros((0, 2)), torch.zeros((0, 2)),
-                pairs[:, 0], pairs[:, 0], values, values,
-            )
         result = ops.match_instances(
             cpu(lidar.boxes, torch.float32),
             cpu(camera.boxes, torch.float32),
