@@ -45,6 +45,11 @@ impl BevRect {
     pub fn area(&self) -> f64 {
         self.area
     }
+
+    /// Axis-aligned bounds `(x_min, y_min, x_max, y_max)` of the corners.
+    pub fn bounds(&self) -> [f64; 4] {
+        self.aabb
+    }
 }
 
 /// A polygon of at most `CAP` vertices on the stack. Clipping a convex polygon

@@ -20,6 +20,8 @@
 //! Dot products are computed in `f32` in one fixed order (see [`dot_lanes`]), so the
 //! result is the same for any number of threads and any SIMD level.
 
+use std::ops::Range;
+
 use rayon::prelude::*;
 
 use crate::boxes::Box3d;
@@ -86,18 +88,37 @@ impl Instances<'_> {
         if let Some(i) = self.boxes.iter().position(|b| !finite(b)) {
             return Err(Error::invalid(names.boxes, format!("box {i} has a non-finite BEV value")));
         }
-        // Blocks reduced without early exit vectorise; the scan of the first bad block names the row.
-        let bad = |v: &f32| !v.is_finite();
-        if let Some(block) = self.features.chunks(FINITE_BLOCK).position(|b| b.iter().fold(false, |acc, v| acc | bad(v))) {
-            let p = block * FINITE_BLOCK + self.features[block * FINITE_BLOCK..].iter().position(bad).unwrap_or(0);
+        if !all_finite(self.features) {
+            let p = self.features.iter().position(|v| !v.is_finite()).unwrap_or(0);
             return Err(Error::invalid(names.features, format!("row {} has a non-finite value", p / self.width.max(1))));
         }
         Ok(())
     }
 }
 
-/// Features checked per block of the finiteness scan.
-const FINITE_BLOCK: usize = 256;
+/// True when no value is NaN or infinite.
+fn all_finite(values: &[f32]) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the feature was detected at run time.
+        return unsafe { all_finite_avx2(values) };
+    }
+    all_finite_generic(values)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn all_finite_avx2(values: &[f32]) -> bool {
+    all_finite_generic(values)
+}
+
+/// Non-finite floats are those with all exponent bits set: the largest masked exponent
+/// tells, and an integer max reduction vectorises.
+#[inline(always)]
+fn all_finite_generic(values: &[f32]) -> bool {
+    const EXPONENT: u32 = 0x7f80_0000;
+    values.iter().fold(0u32, |m, v| m.max(v.to_bits() & EXPONENT)) != EXPONENT
+}
 
 /// DIPM output. Index pairs are `[usize; 2]` rows in the order documented per field.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -185,30 +206,29 @@ fn best_camera_above(lidar: &[Box3d], camera: &[Box3d], threshold: f32) -> Vec<(
         return Vec::new();
     }
     let (rl, rc) = (iou::prepare(lidar), iou::prepare(camera));
-    let (al, ac): (Vec<[f64; 4]>, Vec<[f64; 4]>) = (lidar.iter().map(aabb).collect(), camera.iter().map(aabb).collect());
-    let mut order: Vec<usize> = (0..camera.len()).collect();
-    order.sort_unstable_by(|&a, &b| ac[a][0].total_cmp(&ac[b][0]));
-    let x_min: Vec<f64> = order.iter().map(|&j| ac[j][0]).collect();
-    let widest = ac.iter().map(|b| b[2] - b[0]).fold(0.0f64, f64::max);
+    let al: Vec<[f64; 4]> = rl.iter().map(widened_bounds).collect();
+    let cols = Columns::new(&rc);
     let floor = threshold as f64 - 1e-6;
     let row = |i: usize| {
-        let a = &al[i];
-        let lo = x_min.partition_point(|&x| x < a[0] - widest);
-        let hi = x_min.partition_point(|&x| x <= a[2]);
+        let (a, area_l) = (&al[i], rl[i].area());
+        let lo = cols.x0.partition_point(|&x| x < a[0] - cols.widest);
+        let hi = cols.x0.partition_point(|&x| x <= a[2]);
         let mut best = (0usize, 0.0f32);
-        for &j in &order[lo..hi] {
-            let b = &ac[j];
-            if b[2] >= a[0] && b[1] <= a[3] && a[1] <= b[3] {
-                let overlap = (a[2].min(b[2]) - a[0].max(b[0])) * (a[3].min(b[3]) - a[1].max(b[1]));
-                let (area_l, area_c) = (rl[i].area(), rc[j].area());
-                let inter = overlap.min(area_l.min(area_c));
-                if inter < floor * (area_l + area_c - inter) {
+        let mut keep = [0u8; SWEEP_CHUNK];
+        for start in (lo..hi).step_by(SWEEP_CHUNK) {
+            let end = (start + SWEEP_CHUNK).min(hi);
+            cols.filter(a, area_l, floor, start..end, &mut keep);
+            for (w, word) in keep[..end - start].chunks(8).enumerate() {
+                if word.iter().all(|&k| k == 0) {
                     continue;
                 }
-                let v = iou::iou_rect(&rl[i], &rc[j]);
-                // Candidates come in x order: ties go to the lower index explicitly.
-                if v > best.1 || (v == best.1 && j < best.0) {
-                    best = (j, v);
+                for (t, _) in word.iter().enumerate().filter(|(_, &k)| k != 0) {
+                    let j = cols.order[start + w * 8 + t];
+                    let v = iou::iou_rect(&rl[i], &rc[j]);
+                    // Candidates come in x order: ties go to the lower index explicitly.
+                    if v > best.1 || (v == best.1 && j < best.0) {
+                        best = (j, v);
+                    }
                 }
             }
         }
@@ -224,15 +244,79 @@ fn best_camera_above(lidar: &[Box3d], camera: &[Box3d], threshold: f32) -> Vec<(
 /// Above this many box pairs the IoU rows are split across threads.
 const PARALLEL_PAIRS: usize = 1 << 18;
 
-/// Axis-aligned BEV bounds `(x_min, y_min, x_max, y_max)` of a box, widened by a
-/// margin far above rounding so they contain the corners `iou` computes.
-fn aabb(b: &Box3d) -> [f64; 4] {
-    let (hx, hy) = ((b.dx as f64).abs() * 0.5, (b.dy as f64).abs() * 0.5);
-    let (s, c) = (b.yaw as f64).sin_cos();
-    let (ex, ey) = (hx * c.abs() + hy * s.abs(), hx * s.abs() + hy * c.abs());
-    let (x, y) = (b.x as f64, b.y as f64);
-    let margin = 1e-6 * (1.0 + x.abs().max(y.abs()) + ex + ey);
-    [x - ex - margin, y - ey - margin, x + ex + margin, y + ey + margin]
+/// Camera pairs tested per step of the sweep in [`best_camera_above`].
+const SWEEP_CHUNK: usize = 64;
+
+/// Camera footprints sorted by `x_min`, as columns for the sweep's pair filter.
+struct Columns {
+    order: Vec<usize>,
+    x0: Vec<f64>,
+    y0: Vec<f64>,
+    x1: Vec<f64>,
+    y1: Vec<f64>,
+    area: Vec<f64>,
+    /// Largest `x_max - x_min`: a box overlapping `[a, b]` along x has `x_min >= a - widest`.
+    widest: f64,
+}
+
+impl Columns {
+    fn new(rects: &[iou::BevRect]) -> Self {
+        let bounds: Vec<[f64; 4]> = rects.iter().map(widened_bounds).collect();
+        let mut order: Vec<usize> = (0..rects.len()).collect();
+        order.sort_unstable_by(|&a, &b| bounds[a][0].total_cmp(&bounds[b][0]));
+        let col = |c: usize| order.iter().map(|&j| bounds[j][c]).collect::<Vec<f64>>();
+        let (x0, y0, x1, y1) = (col(0), col(1), col(2), col(3));
+        let area = order.iter().map(|&j| rects[j].area()).collect();
+        let widest = bounds.iter().map(|b| b[2] - b[0]).fold(0.0f64, f64::max);
+        Columns { order, x0, y0, x1, y1, area, widest }
+    }
+}
+
+impl Columns {
+    /// `keep[t] = 1` where camera `start + t` of `window` may reach IoU `floor` with the
+    /// LiDAR footprint of bounds `a` and area `area_l`: the bounds overlap, and the
+    /// intersection bound (bounds overlap, at most the smaller area) passes.
+    fn filter(&self, a: &[f64; 4], area_l: f64, floor: f64, window: Range<usize>, keep: &mut [u8; SWEEP_CHUNK]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the feature was detected at run time.
+            return unsafe { self.filter_avx2(a, area_l, floor, window, keep) };
+        }
+        self.filter_generic(a, area_l, floor, window, keep)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn filter_avx2(&self, a: &[f64; 4], area_l: f64, floor: f64, window: Range<usize>, keep: &mut [u8; SWEEP_CHUNK]) {
+        self.filter_generic(a, area_l, floor, window, keep)
+    }
+
+    /// Branch-free, so it vectorises (inputs are finite: `min` / `max` need no NaN care).
+    #[inline(always)]
+    fn filter_generic(&self, a: &[f64; 4], area_l: f64, floor: f64, window: Range<usize>, keep: &mut [u8; SWEEP_CHUNK]) {
+        let min = |x: f64, y: f64| if x < y { x } else { y };
+        let max = |x: f64, y: f64| if x > y { x } else { y };
+        let w = window;
+        let columns =
+            self.x0[w.clone()].iter().zip(&self.y0[w.clone()]).zip(&self.x1[w.clone()]).zip(&self.y1[w.clone()]).zip(&self.area[w]);
+        for (k, ((((&x0, &y0), &x1), &y1), &area_c)) in keep.iter_mut().zip(columns) {
+            let overlaps = (x1 >= a[0]) & (y0 <= a[3]) & (a[1] <= y1);
+            let overlap = (min(a[2], x1) - max(a[0], x0)) * (min(a[3], y1) - max(a[1], y0));
+            let inter = min(overlap, min(area_l, area_c));
+            // NaN bound (`-inf * 0` with no threshold and zero areas): keep, as the scalar test did.
+            let bound = floor * (area_l + area_c - inter);
+            *k = (overlaps & ((inter >= bound) | bound.is_nan())) as u8;
+        }
+    }
+}
+
+/// A footprint's axis-aligned bounds `(x_min, y_min, x_max, y_max)`, widened by a margin
+/// far above rounding so they contain every point the clipping computes.
+fn widened_bounds(r: &iou::BevRect) -> [f64; 4] {
+    let b = r.bounds();
+    let scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let margin = 1e-6 * (1.0 + scale + (b[2] - b[0]) + (b[3] - b[1]));
+    [b[0] - margin, b[1] - margin, b[2] + margin, b[3] + margin]
 }
 
 /// Stage 1 before the group filter, from each LiDAR row's first argmax `(j, IoU)`.
@@ -265,9 +349,13 @@ fn unmatched(n: usize, matched: &[usize]) -> Vec<usize> {
 /// Logical SIMD width of the dot products: element `d` of a row goes to lane `d % LANES`.
 pub const LANES: usize = 16;
 /// Query rows per register tile.
-const TILE_Q: usize = 3;
+const TILE_Q: usize = 4;
 /// Reference rows per register tile.
 const TILE_R: usize = 4;
+/// Bytes of reference rows per L1 block of [`most_similar`].
+const BLOCK_BYTES: usize = 24 << 10;
+/// Query tiles per job of [`most_similar`].
+const CHUNK_TILES: usize = 32;
 /// Above this many multiply-adds the queries are split across threads.
 const PARALLEL_WORK: usize = 1 << 22;
 
@@ -305,32 +393,94 @@ fn most_similar_with(features: &[f32], width: usize, queries: &[usize], refs: &[
         idx.iter().map(|&i| &src[i * pw..(i + 1) * pw]).chain(std::iter::repeat_n(&zeros[..], pad)).collect()
     };
     let (q, r) = (rows_of(queries, TILE_Q), rows_of(refs, TILE_R));
-    let kernel = tile_kernel();
-    let work = |(qb, best): (usize, &mut [(usize, f32)])| {
-        let qs: &[&[f32]; TILE_Q] = q[qb * TILE_Q..(qb + 1) * TILE_Q].try_into().unwrap();
-        let mut tile = [[0.0f32; TILE_R]; TILE_Q];
-        for rb in 0..nr.div_ceil(TILE_R) {
-            kernel(qs, r[rb * TILE_R..(rb + 1) * TILE_R].try_into().unwrap(), pw, &mut tile);
-            for (b, row) in best.iter_mut().zip(&tile) {
-                for (ri, &v) in row.iter().enumerate().take(nr - rb * TILE_R) {
-                    // Visiting t in increasing order, `>` keeps the first maximum.
-                    if v > b.1 || (b.1.is_nan() && !v.is_nan()) {
-                        *b = (rb * TILE_R + ri, v);
+    // Blocks of reference rows that stay in L1 while every query tile of a chunk passes
+    // over them: streaming all references from L2 per query tile starved the FMAs.
+    let block_tiles = (BLOCK_BYTES / (TILE_R * pw * 4)).max(1);
+    let chunk_rows = TILE_Q * CHUNK_TILES;
+    let work = |(chunk, best): (usize, &mut [(usize, f32)])| {
+        let qs = &q[chunk * chunk_rows..(chunk * chunk_rows + best.len().div_ceil(TILE_Q) * TILE_Q)];
+        scan_chunk(qs, &r, nr, pw, block_tiles, best);
+    };
+    if parallel {
+        threads::install(|| out.par_chunks_mut(chunk_rows).enumerate().for_each(work));
+    } else {
+        out.chunks_mut(chunk_rows).enumerate().for_each(work);
+    }
+    out
+}
+
+/// [`scan_chunk_with`] with the fastest tile kernel this CPU runs (all give identical
+/// results); the kernel is inlined into the scan, which is compiled for its features.
+fn scan_chunk(q: &[&[f32]], r: &[&[f32]], nr: usize, pw: usize, block_tiles: usize, best: &mut [(usize, f32)]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature was detected at run time.
+            return unsafe { scan_chunk_avx512(q, r, nr, pw, block_tiles, best) };
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the features were detected at run time.
+            return unsafe { scan_chunk_avx2(q, r, nr, pw, block_tiles, best) };
+        }
+    }
+    scan_chunk_with(q, r, nr, pw, block_tiles, best, tile_generic)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn scan_chunk_avx512(q: &[&[f32]], r: &[&[f32]], nr: usize, pw: usize, block_tiles: usize, best: &mut [(usize, f32)]) {
+    // SAFETY (of the kernel call): this function runs only where avx512f was detected.
+    scan_chunk_with(q, r, nr, pw, block_tiles, best, |qs, rs, pw, out| unsafe { tile_avx512(qs, rs, pw, out) })
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn scan_chunk_avx2(q: &[&[f32]], r: &[&[f32]], nr: usize, pw: usize, block_tiles: usize, best: &mut [(usize, f32)]) {
+    scan_chunk_with(q, r, nr, pw, block_tiles, best, tile_generic)
+}
+
+/// `best[q] = (t, dot)`, the first `t < nr` maximising the dot product of query row
+/// `q[q]` with reference row `r[t]`, for the query tiles of one chunk (`q` and `r` are
+/// padded to whole tiles with zero rows).
+#[inline(always)]
+fn scan_chunk_with(
+    q: &[&[f32]],
+    r: &[&[f32]],
+    nr: usize,
+    pw: usize,
+    block_tiles: usize,
+    best: &mut [(usize, f32)],
+    kernel: impl Fn(&[&[f32]; TILE_Q], &[&[f32]; TILE_R], usize, &mut [[f32; TILE_R]; TILE_Q]),
+) {
+    let ref_tiles = nr.div_ceil(TILE_R);
+    // `(usize::MAX, -inf)` until a number is seen, so NaN never wins over one.
+    best.fill((usize::MAX, f32::NEG_INFINITY));
+    let mut tile = [[0.0f32; TILE_R]; TILE_Q];
+    for b0 in (0..ref_tiles).step_by(block_tiles) {
+        for (qs, best) in q.chunks_exact(TILE_Q).zip(best.chunks_mut(TILE_Q)) {
+            let qs: &[&[f32]; TILE_Q] = qs.try_into().unwrap();
+            for rb in b0..(b0 + block_tiles).min(ref_tiles) {
+                kernel(qs, r[rb * TILE_R..(rb + 1) * TILE_R].try_into().unwrap(), pw, &mut tile);
+                for (b, row) in best.iter_mut().zip(&tile) {
+                    // A new maximum is rare after the first tiles: one test per row skips the scan.
+                    let top = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    if top < b.1 || (top == b.1 && b.0 != usize::MAX) {
+                        continue;
+                    }
+                    for (ri, &v) in row.iter().enumerate().take(nr - rb * TILE_R) {
+                        // Visiting t in increasing order, `>` keeps the first maximum.
+                        if v > b.1 || (v == b.1 && b.0 == usize::MAX) {
+                            *b = (rb * TILE_R + ri, v);
+                        }
                     }
                 }
             }
         }
-        // All dots NaN: the first reference, as a row scan would give.
-        for b in best.iter_mut().filter(|b| b.1.is_nan()) {
-            b.0 = 0;
-        }
-    };
-    if parallel {
-        threads::install(|| out.par_chunks_mut(TILE_Q).enumerate().for_each(work));
-    } else {
-        out.chunks_mut(TILE_Q).enumerate().for_each(work);
     }
-    out
+    // All dots NaN: the first reference, as a row scan would give.
+    for b in best.iter_mut().filter(|b| b.0 == usize::MAX) {
+        *b = (0, f32::NAN);
+    }
 }
 
 /// Reference dot product in the kernel's order.
@@ -364,24 +514,6 @@ fn pad_rows(features: &[f32], width: usize, padded_width: usize) -> Vec<f32> {
         dst[..width].copy_from_slice(&src[..width]);
     }
     out
-}
-
-type TileKernel = fn(&[&[f32]; TILE_Q], &[&[f32]; TILE_R], usize, &mut [[f32; TILE_R]; TILE_Q]);
-
-/// The fastest tile kernel this CPU runs; all give identical results.
-fn tile_kernel() -> TileKernel {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the feature was detected at run time.
-            return |q, r, pw, out| unsafe { tile_avx512(q, r, pw, out) };
-        }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the features were detected at run time.
-            return |q, r, pw, out| unsafe { tile_avx2(q, r, pw, out) };
-        }
-    }
-    tile_generic
 }
 
 /// [`tile_generic`] with explicit AVX-512 registers: one `zmm` per lane vector, the four
@@ -427,12 +559,6 @@ fn reduce4_avx512(x: &[std::arch::x86_64::__m512; 4]) -> [f32; 4] {
     // SAFETY: `lanes` holds 16 floats.
     unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), s1) };
     [lanes[0], lanes[4], lanes[8], lanes[12]]
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn tile_avx2(q: &[&[f32]; TILE_Q], r: &[&[f32]; TILE_R], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
-    tile_generic(q, r, pw, out)
 }
 
 /// Dot products of `TILE_Q` packed query rows with `TILE_R` packed reference rows
@@ -482,6 +608,21 @@ mod tests {
     /// First argmax of every row of a row-major matrix (the reference for `best_camera`).
     fn row_argmax(iou: &[f32], m: usize) -> Vec<(usize, f32)> {
         iou.chunks_exact(m).map(|row| row.iter().enumerate().fold((0, row[0]), |b, (j, &v)| if v > b.1 { (j, v) } else { b })).collect()
+    }
+
+    #[test]
+    fn finiteness_scan_finds_every_non_finite_value() {
+        let mut v = vec![1.5f32; 1000];
+        v[999] = f32::MAX;
+        v[0] = -f32::MIN_POSITIVE / 2.0; // subnormal
+        assert!(all_finite(&v) && all_finite_generic(&v) && all_finite(&[]));
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -f32::NAN] {
+            for at in [0, 17, 998, 999] {
+                let mut w = v.clone();
+                w[at] = bad;
+                assert!(!all_finite(&w) && !all_finite_generic(&w), "{bad} at {at}");
+            }
+        }
     }
 
     #[test]
@@ -572,6 +713,26 @@ mod tests {
     }
 
     #[test]
+    fn most_similar_across_blocks_and_chunks() {
+        // 300 queries span several chunks and 70 references several L1 blocks at width 256;
+        // duplicated reference rows make ties that must go to the first.
+        let (width, n) = (256, 400);
+        let mut features: Vec<f32> = (0..n * width).map(|i| ((i * 7919 % 1009) as f32 - 504.0) / 97.0).collect();
+        features.copy_within(310 * width..311 * width, 340 * width);
+        let queries: Vec<usize> = (0..300).collect();
+        let refs: Vec<usize> = (300..370).collect();
+        let got = most_similar_with(&features, width, &queries, &refs, false);
+        assert_eq!(got, most_similar_with(&features, width, &queries, &refs, true));
+        let row = |i: usize| &features[i * width..(i + 1) * width];
+        for (&q, &(t, v)) in queries.iter().zip(&got) {
+            let dots: Vec<f32> = refs.iter().map(|&r| dot_lanes(row(q), row(r))).collect();
+            let first = dots.iter().position(|&d| d == dots.iter().cloned().fold(f32::MIN, f32::max)).unwrap();
+            assert_eq!((t, v.to_bits()), (first, dots[first].to_bits()), "query {q}");
+            assert_ne!(t, 40, "ref 340 duplicates ref 310 (t = 10), which comes first");
+        }
+    }
+
+    #[test]
     fn most_similar_matches_reference_order() {
         let width = 37;
         let n = 11;
@@ -596,9 +757,9 @@ mod tests {
         let row_p = |i: usize| &padded[i * pw..(i + 1) * pw];
         let (q, r): ([&[f32]; TILE_Q], [&[f32]; TILE_R]) =
             (std::array::from_fn(|i| row_p(queries[i])), std::array::from_fn(|i| row_p(refs[i])));
-        let (mut a, mut b) = ([[0.0; TILE_R]; TILE_Q], [[0.0; TILE_R]; TILE_Q]);
-        tile_generic(&q, &r, pw, &mut a);
-        tile_kernel()(&q, &r, pw, &mut b);
+        let (mut a, mut b) = ([(0, 0.0); TILE_Q], [(0, 0.0); TILE_Q]);
+        scan_chunk_with(&q, &r, TILE_R, pw, 1, &mut a, tile_generic);
+        scan_chunk(&q, &r, TILE_R, pw, 1, &mut b);
         assert_eq!(a, b);
         // A width that needs no padding takes the rows in place: the same values.
         let wide: Vec<f32> = (0..n * 32).map(|i| ((i * 31 % 17) as f32 - 8.0) / 3.0).collect();
