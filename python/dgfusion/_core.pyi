@@ -41,7 +41,12 @@ def circle_nms(
 def set_num_threads(n: int) -> None: ...
 def get_num_threads() -> int: ...
 
-# --- instance (DIPM matching, four-neighbour scatter) ---
+# --- instance (heatmap peaks, DIPM matching, four-neighbour scatter) ---
+
+def heatmap_peaks(
+    heat: npt.NDArray[np.float32], groups: list[int], kernel: int, k: int, min_logit: float
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """``(logits, channels, cells)``, each ``(len(groups), k')``."""
 
 def match_instances(
     lidar_boxes: npt.NDArray[np.float32],

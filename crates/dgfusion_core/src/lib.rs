@@ -14,6 +14,7 @@ pub mod grouping;
 pub mod iou;
 pub mod matching;
 pub mod nms;
+pub mod peaks;
 pub mod scatter;
 pub mod threads;
 pub mod voxel;

@@ -14,9 +14,10 @@ from dgfusion.ops.geometry import (
     set_num_threads,
     voxelize,
 )
-from dgfusion.ops.instance import InstanceMatches, four_neighbour_scatter, match_instances
+from dgfusion.ops.instance import HeatmapPeaks, InstanceMatches, four_neighbour_scatter, heatmap_peaks, match_instances
 
 __all__ = [
+    "HeatmapPeaks",
     "InstanceMatches",
     "boxes_iou_3d",
     "boxes_iou_bev",
@@ -25,6 +26,7 @@ __all__ = [
     "dynamic_voxelize",
     "four_neighbour_scatter",
     "get_num_threads",
+    "heatmap_peaks",
     "match_instances",
     "nms_bev",
     "set_num_threads",

@@ -1,4 +1,5 @@
-"""Instance ops on the Rust core: DIPM matching and the IGPE four-neighbour scatter.
+"""Instance ops on the Rust core: heatmap peaks (proposal decoding), DIPM matching and the
+IGPE four-neighbour scatter.
 
 numpy in gives numpy out; a torch tensor in gives tensors out on the input's device.
 Both ops give bit-identical output for any :func:`dgfusion.ops.set_num_threads` value.
@@ -18,7 +19,7 @@ import torch
 from dgfusion import _core
 from dgfusion.ops._convert import as_array, device_of, is_torch, like
 
-__all__ = ["InstanceMatches", "four_neighbour_scatter", "match_instances"]
+__all__ = ["HeatmapPeaks", "InstanceMatches", "four_neighbour_scatter", "heatmap_peaks", "match_instances"]
 
 Array = np.ndarray | torch.Tensor
 
@@ -122,6 +123,71 @@ def match_instances(
     )
     out = (like(a, torch_out, device) for a in (eip, eip_iou, c_hip, c_sim, l_hip, l_sim))
     return InstanceMatches(*out)
+
+
+# --- heatmap peaks ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class HeatmapPeaks:
+    """:func:`heatmap_peaks` output, each ``(..., G, k')`` (numpy, or tensors for torch input).
+
+    ``logits`` (float32) in descending order per group; ``channels`` (int64) the channel
+    within the group, ``-1`` for void entries; ``cells`` (int64) flat ``row * W + col``.
+    """
+
+    logits: Array
+    channels: Array
+    cells: Array
+
+
+def heatmap_peaks(
+    heat: Array, kernel: int, k: int, min_logit: float = -math.inf, groups: Sequence[int] | None = None
+) -> HeatmapPeaks:
+    """CenterPoint's max-pool NMS and top-k per group of channels, in one pass over logits.
+
+    Args:
+        heat: ``(..., C, H, W)`` heatmap logits (e.g. ``(B, C, H, W)``; ``(H, W)`` is one map).
+        kernel: odd NMS window; a cell is a peak when its logit is at least every logit
+            of the ``kernel x kernel`` window around it inside the map (``max_pool2d``
+            with stride 1 and ``-inf`` padding). NaN is never a peak, nor is a cell with
+            a NaN in its window.
+        k: entries kept per group.
+        min_logit: cells below it are not considered (``logit(score threshold)``).
+        groups: channel counts of consecutive groups (CenterPoint's task groups of
+            classes), summing to ``C``; ``None``: every channel on its own.
+
+    Returns:
+        :class:`HeatmapPeaks` with ``k' = min(k, max(groups) * H * W)`` entries per group:
+        the group's peaks of largest logit (ties: lower channel, then lower cell), then,
+        when fewer qualify, *fillers*, the group's other ``(channel, cell)`` pairs in that
+        order with logit ``-inf`` (score 0 after a sigmoid: where a dense top-k of
+        ``sigmoid(heat) * is_peak`` ranks non-peaks), then void entries (channel ``-1``)
+        once the group's cells run out.
+
+    Peaks are found on the logits: sigmoid is increasing, so this equals peaks of the
+    scores except where float32 rounds different logits to one score (above ~0.9999).
+    """
+    torch_out = is_torch(heat)
+    device = device_of(heat)
+    arr = as_array(heat, "heat")
+    if arr.ndim < 2:
+        raise ValueError(f"heat: expected a (..., C, H, W) map, got shape {tuple(arr.shape)}")
+    if arr.ndim == 2:
+        arr = arr[None]
+    for name, value in (("kernel", kernel), ("k", k)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
+            raise ValueError(f"{name}: expected a non-negative integer, got {value!r}")
+    if isinstance(min_logit, bool) or not isinstance(min_logit, numbers.Real) or math.isnan(min_logit):
+        raise ValueError(f"min_logit: expected a number, got {min_logit!r}")
+    lead, (c, h, w) = arr.shape[:-3], arr.shape[-3:]
+    sizes = [1] * c if groups is None else [int(g) for g in groups]
+    if any(g < 1 for g in sizes) or sum(sizes) != c:
+        raise ValueError(f"groups: expected positive channel counts summing to {c} (the channels of heat), got {list(sizes)}")
+    kk = min(int(k), max(sizes, default=0) * h * w)
+    out = _core.heatmap_peaks(arr.reshape(-1, h, w), sizes * math.prod(lead), int(kernel), int(k), float(min_logit))
+    shaped = (like(a.reshape(*lead, len(sizes), kk), torch_out, device) for a in out)
+    return HeatmapPeaks(*shaped)
 
 
 # --- four-neighbour scatter -------------------------------------------------------------

@@ -1,4 +1,4 @@
-//! Bindings of the instance kernels: DIPM matching and the four-neighbour scatter.
+//! Bindings of the instance kernels: heatmap peaks, DIPM matching and the four-neighbour scatter.
 //!
 //! The Python wrapper `dgfusion.ops.instance` converts and validates shapes; these
 //! functions only move arrays across and release the GIL around the kernels.
@@ -9,6 +9,7 @@ use pyo3::prelude::*;
 use crate::boxes::boxes_from_rows;
 use crate::grouping::{GroupTable, Strategy};
 use crate::matching::{self, Instances};
+use crate::peaks;
 use crate::scatter::{self, CellPlan, Real};
 
 /// `(N, 2)` int64 array of index pairs.
@@ -159,7 +160,29 @@ fn four_neighbour_scatter_backward_f64<'py>(
     backward(py, grad_out, rows, cols, features, weights)
 }
 
+#[pyfunction]
+#[allow(clippy::type_complexity)]
+fn heatmap_peaks<'py>(
+    py: Python<'py>,
+    heat: PyReadonlyArray3<'py, f32>,
+    groups: Vec<usize>,
+    kernel: usize,
+    k: usize,
+    min_logit: f32,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let [h, w] = [heat.shape()[1], heat.shape()[2]];
+    let maps = heat.as_slice()?;
+    let p = py.detach(|| peaks::top_peaks(maps, &groups, h, w, kernel, k, min_logit))?;
+    let shape = [groups.len(), p.k];
+    Ok((
+        PyArray1::from_vec(py, p.logits).reshape(shape)?.into_any(),
+        PyArray1::from_vec(py, p.channels).reshape(shape)?.into_any(),
+        PyArray1::from_vec(py, p.cells).reshape(shape)?.into_any(),
+    ))
+}
+
 pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(heatmap_peaks, m)?)?;
     m.add_function(wrap_pyfunction!(match_instances, m)?)?;
     m.add_function(wrap_pyfunction!(four_neighbour_cell_plan, m)?)?;
     m.add_function(wrap_pyfunction!(four_neighbour_scatter_f32, m)?)?;

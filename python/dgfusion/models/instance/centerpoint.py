@@ -15,6 +15,7 @@ centre in (col, row), ``height (1)`` z of the box centre, ``dim (3)`` log of
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -22,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dgfusion import ops
 from dgfusion.conventions import CLASS_TO_LABEL, BevGrid
 from dgfusion.models.instance.config import DGFusionConfig
 from dgfusion.models.instance.layout import conv2d
@@ -335,57 +337,106 @@ def decode_proposals(
     Per head, task and sample: the top ``proposals_per_task`` cells and classes of
     the task's sigmoid heatmaps after ``nms_kernel`` max-pool NMS, scores below
     ``score_threshold`` dropped. All heads, tasks and samples are decoded at once:
-    one sigmoid and peak filter over all heatmaps (heads and classes on the channel
-    axis), a top-k per class, one top-k per task over the ``(task, class slot * k)``
-    layout (a task's top k lie in the union of its classes' top k), the regression
-    at the selected cells, one transfer of the keep mask to the host (the only sync
-    on CUDA; the regression is skipped when nothing is kept). The result
-    equals a loop over tasks and samples with ``max_pool2d`` (up to the order of
-    tied scores).
+    the ranked peaks of every task (:func:`_task_peaks`: one Rust pass on the CPU),
+    the regression at the selected cells, one transfer of the keep mask to the host
+    (the only sync on CUDA; the regression is skipped when nothing is kept). The
+    result equals a loop over tasks and samples with ``max_pool2d`` (up to the order
+    of tied scores).
     """
     head = heads[0]
     layout = (head.task_labels, head.top_k, head.nms_kernel, head.grid)
     if any((h.task_labels, h.top_k, h.nms_kernel, h.grid) != layout for h in heads):
         raise ValueError("decode_proposals: the heads must share task groups, proposals_per_task, NMS kernel and grid")
-    groups, tasks = len(heads), len(head.task_labels)
-    logits = [p["heatmap"] for pred in preds for p in pred]
-    b, _, h, w = logits[0].shape
-    channels = sum(x.shape[1] for x in logits)
-    heat = torch.empty((b, channels, h, w), dtype=torch.float32, device=logits[0].device)
-    for x, part in zip(logits, heat.split([x.shape[1] for x in logits], dim=1)):
-        part.copy_(x.detach())  # one contiguous map of all heads and classes
-    # The global maximum is a peak and sigmoid is monotonic: below the threshold (untrained
-    # heads at gamma 0.7) nothing can pass. The margin covers a rounding difference between
-    # this sigmoid and the vectorised one of the whole map.
-    if float(torch.sigmoid(heat.amax())) < score_threshold - 1e-6:
-        return _no_proposals(heat, b, groups)
-    heat.sigmoid_()
-    heat = heat.mul_(heat == local_max(heat, head.nms_kernel))
-    class_scores, class_pixels = heat.reshape(b, channels, h * w).topk(min(head.top_k, h * w), dim=2)  # (B, G * n, k)
+    groups = len(heads)
+    maps = [_class_maps([p["heatmap"] for p in pred]) for pred in preds]  # per head: all its classes (B, n, H, W)
+    b, _, h, w = maps[0].shape
+    peaks = _task_peaks([m.detach().float() for m in maps], head, score_threshold)
+    if peaks is None:  # nothing reaches the threshold (untrained heads at gamma 0.7)
+        return _no_proposals(maps[0], b, groups)
+    scores, slot, pixel = peaks  # (B, G, T, K)
+    rows, cols = pixel // w, pixel % w
+    keep = ((slot >= 0) & (scores >= score_threshold)).cpu()  # the one host transfer
+    if not keep.any():  # nothing to regress
+        return _no_proposals(scores, b, groups)
+    if all("shared" in pred[0] for pred in preds):
+        regression = regression_at_cells(heads, [pred[0]["shared"] for pred in preds], rows, cols)
+    else:
+        regression = torch.stack([_gather_regression(pred, pixel[:, g]) for g, pred in enumerate(preds)], dim=1)
+    boxes = _boxes_from_regression(regression, rows, cols, head.grid)  # (B, G, T, K, 9)
+    labels = head.task_label_table.expand(b, groups, -1, -1).gather(3, slot.clamp(min=0))
+    flat = _split_samples(*(t.flatten(0, 1).flatten(1, 2) for t in (boxes, scores, labels, keep)))  # rows (B * G, T * K)
+    return [flat[g::groups] for g in range(groups)]
+
+
+def _class_maps(parts: list[torch.Tensor]) -> torch.Tensor:
+    """The tasks' heatmaps ``(B, n_t, H, W)`` as one ``(B, sum n_t, H, W)`` map: the tensor they
+    are consecutive channel slices of (a single heatmap conv split by task), else a copy."""
+    base = parts[0]._base
+    if base is not None and base.dim() == 4 and all(p._base is base and p.stride() == base.stride() for p in parts):
+        starts = [sum(p.shape[1] for p in parts[:t]) for t in range(len(parts))]
+        offsets = [base.storage_offset() + start * base.stride(1) for start in starts]
+        if [p.storage_offset() for p in parts] == offsets and sum(p.shape[1] for p in parts) == base.shape[1]:
+            return base
+    return torch.cat(parts, dim=1)
+
+
+def _task_peaks(maps: list[torch.Tensor], head: CenterPointHead, threshold: float) -> tuple[torch.Tensor, ...] | None:
+    """``(scores, slot, pixel)``, each ``(B, G, T, K)``: per sample, head ``g`` and task of
+    the head's logits ``maps[g] (B, n, H, W)`` (its tasks' classes on the channel axis),
+    the top ``K`` of ``sigmoid`` after ``nms_kernel`` max-pool NMS over the task's
+    classes and cells (non-peaks score 0); ``slot`` is the class within the task, ``-1``
+    past its cells. ``None`` when no score can reach ``threshold``.
+
+    On the CPU one Rust pass per head (:func:`dgfusion.ops.heatmap_peaks`) finds and
+    ranks the peaks of logit at least ``logit(threshold)``; elsewhere torch ops do the
+    same densely. The margins cover rounding differences between sigmoids; the exact
+    threshold is applied to the scores afterwards.
+    """
+    return (_task_peaks_cpu if maps[0].device.type == "cpu" else _task_peaks_dense)(maps, head, threshold)
+
+
+def _task_peaks_cpu(maps: list[torch.Tensor], head: CenterPointHead, threshold: float) -> tuple[torch.Tensor, ...] | None:
+    """:func:`_task_peaks` in one Rust pass over each head's logits."""
+    floor = -math.inf if threshold <= 0 else math.inf if threshold >= 1 else math.log(threshold / (1 - threshold)) - 1e-3
+    sizes = [len(labels) for labels in head.task_labels]
+    found = [ops.heatmap_peaks(m.contiguous(), head.nms_kernel, head.top_k, floor, groups=sizes) for m in maps]
+    logits = torch.stack([p.logits for p in found], dim=1)
+    if threshold > 0 and not bool((logits > -math.inf).any()):
+        return None
+    return logits.sigmoid_(), torch.stack([p.channels for p in found], dim=1), torch.stack([p.cells for p in found], dim=1)
+
+
+def _task_peaks_dense(maps: list[torch.Tensor], head: CenterPointHead, threshold: float) -> tuple[torch.Tensor, ...] | None:
+    """:func:`_task_peaks` in torch ops on any device: dense peaks per class, then a top-k
+    over each task's class lists (a task's top k lie in the union of its classes' top k)."""
+    heat = torch.cat(maps, dim=1)  # (B, G * n, H, W)
+    (b, channels), groups, tasks = heat.shape[:2], len(maps), len(head.task_labels)
+    # The global maximum is a peak and sigmoid is monotonic: one host sync tells.
+    if float(torch.sigmoid(heat.amax())) < threshold - 1e-6:
+        return None
+    class_scores, class_pixels = dense_class_peaks(heat, head.nms_kernel, head.top_k)  # (B, G * n, k)
     k = class_scores.shape[2]
     # Channel of each (head, task, class slot); padded slots read the -inf filler at index G * n.
     per_head = channels // groups
     slots = head.task_channels.unsqueeze(0) + per_head * torch.arange(groups, device=heat.device).view(-1, 1, 1)
     slots = torch.where(head.task_channels == per_head, channels, slots).flatten()  # (G * T * S,)
     filler = class_scores.new_full((b, 1, k), float("-inf"))
-    per_task = torch.cat((class_scores, filler), dim=1)[:, slots].reshape(b, groups * tasks, -1)  # (B, G * T, S * k)
+    per_task = torch.cat((class_scores, filler), dim=1)[:, slots].reshape(b, groups * tasks, -1)
     scores, index = per_task.topk(min(head.top_k, per_task.shape[2]), dim=2)  # (B, G * T, K)
-    pixels = torch.cat((class_pixels, class_pixels[:, :1]), dim=1)[:, slots].reshape(b, groups * tasks, -1)
-    slot, pixel = index // k, pixels.gather(2, index)
+    pixels = torch.cat((class_pixels, class_pixels[:, :1]), dim=1)[:, slots].reshape(per_task.shape)
+    slot = index // k
+    slot = torch.where(slot < head.task_sizes.repeat(groups).view(1, -1, 1), slot, -1)
     shape = (b, groups, tasks, -1)
-    scores, slot, rows, cols = scores.view(shape), slot.view(shape), (pixel // w).view(shape), (pixel % w).view(shape)
-    keep = ((slot < head.task_sizes.view(1, 1, -1, 1)) & (scores >= score_threshold)).cpu()  # the one host transfer
-    if not keep.any():  # nothing to regress
-        return _no_proposals(scores, b, groups)
-    if all("shared" in pred[0] for pred in preds):
-        regression = regression_at_cells(heads, [pred[0]["shared"] for pred in preds], rows, cols)
-    else:
-        cells = rows * w + cols  # (B, G, T, K) flat cell indices
-        regression = torch.stack([_gather_regression(pred, cells[:, g]) for g, pred in enumerate(preds)], dim=1)
-    boxes = _boxes_from_regression(regression, rows, cols, head.grid)  # (B, G, T, K, 9)
-    labels = head.task_label_table.expand(b, groups, -1, -1).gather(3, slot)
-    flat = _split_samples(*(t.flatten(0, 1).flatten(1, 2) for t in (boxes, scores, labels, keep)))  # rows (B * G, T * K)
-    return [flat[g::groups] for g in range(groups)]
+    return scores.view(shape), slot.view(shape), pixels.gather(2, index).view(shape)
+
+
+def dense_class_peaks(heat: torch.Tensor, kernel: int, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``topk(sigmoid(heat) * (sigmoid(heat) == max_pool(sigmoid(heat))))`` per map of
+    ``heat (B, C, H, W)``: CenterPoint's decoding in torch ops (any device)."""
+    b, c, h, w = heat.shape
+    scores = heat.sigmoid()
+    scores = scores.mul_(scores == local_max(scores, kernel))
+    return scores.reshape(b, c, h * w).topk(min(k, h * w), dim=2)
 
 
 def _no_proposals(like: torch.Tensor, samples: int, heads: int) -> list[list[Proposals]]:
