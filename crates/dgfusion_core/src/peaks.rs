@@ -43,6 +43,11 @@ pub fn top_peaks(maps: &[f32], groups: &[usize], height: usize, width: usize, ke
     top_peaks_with(maps, groups, height, width, kernel, k, min_logit, height * width / DIRECT_SHARE)
 }
 
+/// Above this many cells the maps are split across threads. Below it (a decoder's
+/// heatmaps: ~0.1-0.3 ms of work) the calling thread does better: called between torch
+/// ops, the pool's threads compete for the cores with torch's still-spinning workers.
+const PARALLEL_CELLS: usize = 1 << 22;
+
 /// Cells per window test a map's direct scan may spend before [`channel_peaks`] switches
 /// to window maxima (both give the same peaks).
 const DIRECT_SHARE: usize = 64;
@@ -78,7 +83,12 @@ fn top_peaks_with(
         vec![Vec::new(); channels]
     } else {
         let scan = |scratch: &mut Scratch, map: &[f32]| channel_peaks(map, height, width, kernel / 2, per_map, min_logit, budget, scratch);
-        threads::install(|| maps.par_chunks(area).map_init(Scratch::default, scan).collect())
+        if maps.len() >= PARALLEL_CELLS {
+            threads::install(|| maps.par_chunks(area).map_init(Scratch::default, scan).collect())
+        } else {
+            let mut scratch = Scratch::default();
+            maps.chunks(area).map(|map| scan(&mut scratch, map)).collect()
+        }
     };
     let mut out =
         Peaks { logits: vec![FILLER; groups.len() * k], channels: vec![-1; groups.len() * k], cells: vec![0; groups.len() * k], k };

@@ -358,8 +358,14 @@ pub fn scatter_backward<T: Real>(
             g.iter_mut().for_each(|a| *a = w * *a);
         }
     };
-    let chunks = grad_features.par_chunks_mut(FEATURE_CHUNK * channels).zip(grad_weights.par_chunks_mut(FEATURE_CHUNK));
-    threads::install(|| chunks.enumerate().for_each(job));
+    if k <= FEATURE_CHUNK {
+        // One job: run it here rather than hand it to the pool (between torch ops, the
+        // pool's threads compete for the cores with torch's still-spinning workers).
+        job((0, (&mut grad_features[..], &mut grad_weights[..])));
+    } else {
+        let chunks = grad_features.par_chunks_mut(FEATURE_CHUNK * channels).zip(grad_weights.par_chunks_mut(FEATURE_CHUNK));
+        threads::install(|| chunks.enumerate().for_each(job));
+    }
     Ok((grad_features, grad_weights))
 }
 
