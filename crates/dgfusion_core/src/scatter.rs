@@ -24,9 +24,124 @@ use crate::error::{Error, Result};
 use crate::threads;
 
 /// The element types the kernels run on (`f32` for training, `f64` for gradcheck).
-pub trait Real: Copy + Default + Send + Sync + PartialEq + Add<Output = Self> + Mul<Output = Self> + AddAssign + 'static {}
-impl Real for f32 {}
+pub trait Real: Copy + Default + Send + Sync + PartialEq + Add<Output = Self> + Mul<Output = Self> + AddAssign + 'static {
+    /// `cells[p * C + ch] = planes[ch][p]` for the `C = planes.len()` planes of one band:
+    /// the `(C, cells)` -> `(cells, C)` copy of the dense forward, in tiles of [`TILE`]
+    /// cells so that the strided side stays in L1.
+    fn planes_to_cells(planes: &[&[Self]], cells: &mut [Self]) {
+        let c = planes.len();
+        for t0 in (0..cells.len() / c.max(1)).step_by(TILE) {
+            let t1 = (t0 + TILE).min(cells.len() / c);
+            for (ch, plane) in planes.iter().enumerate() {
+                for (p, &x) in (t0..t1).zip(&plane[t0..t1]) {
+                    cells[p * c + ch] = x;
+                }
+            }
+        }
+    }
+
+    /// The inverse copy: `planes[ch][p] = cells[p * C + ch]`.
+    fn cells_to_planes(cells: &[Self], planes: &mut [&mut [Self]]) {
+        let c = planes.len();
+        for t0 in (0..cells.len() / c.max(1)).step_by(TILE) {
+            let t1 = (t0 + TILE).min(cells.len() / c);
+            for (ch, plane) in planes.iter_mut().enumerate() {
+                for (p, o) in (t0..t1).zip(&mut plane[t0..t1]) {
+                    *o = cells[p * c + ch];
+                }
+            }
+        }
+    }
+}
+
 impl Real for f64 {}
+
+/// `f32` copies by 4 x 4 SSE transposes (baseline on x86_64), about 3x the scalar loops.
+impl Real for f32 {
+    #[cfg(target_arch = "x86_64")]
+    fn planes_to_cells(planes: &[&[f32]], cells: &mut [f32]) {
+        use std::arch::x86_64::*;
+        let c = planes.len();
+        let n = cells.len() / c.max(1);
+        if c % 4 != 0 || n % 4 != 0 || planes.iter().any(|p| p.len() < n) {
+            return scalar_planes_to_cells(planes, cells);
+        }
+        for t0 in (0..n).step_by(TILE) {
+            let t1 = (t0 + TILE).min(n);
+            for ch in (0..c).step_by(4) {
+                let rows = [planes[ch], planes[ch + 1], planes[ch + 2], planes[ch + 3]];
+                for p in (t0..t1).step_by(4) {
+                    // SAFETY: `p + 3 < n <= rows[i].len()` and `(p + 3) * c + ch + 3 < n * c`, checked above.
+                    unsafe {
+                        let r: [__m128; 4] = std::array::from_fn(|i| _mm_loadu_ps(rows[i].as_ptr().add(p)));
+                        for (j, v) in transpose4(r).into_iter().enumerate() {
+                            _mm_storeu_ps(cells.as_mut_ptr().add((p + j) * c + ch), v);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn cells_to_planes(cells: &[f32], planes: &mut [&mut [f32]]) {
+        use std::arch::x86_64::*;
+        let c = planes.len();
+        let n = cells.len() / c.max(1);
+        if c % 4 != 0 || n % 4 != 0 || planes.iter().any(|p| p.len() < n) {
+            return scalar_cells_to_planes(cells, planes);
+        }
+        for t0 in (0..n).step_by(TILE) {
+            let t1 = (t0 + TILE).min(n);
+            for ch in (0..c).step_by(4) {
+                for p in (t0..t1).step_by(4) {
+                    // SAFETY: as in `planes_to_cells`, with the roles of the two sides swapped.
+                    unsafe {
+                        let r: [__m128; 4] = std::array::from_fn(|j| _mm_loadu_ps(cells.as_ptr().add((p + j) * c + ch)));
+                        for (i, v) in transpose4(r).into_iter().enumerate() {
+                            _mm_storeu_ps(planes[ch + i].as_mut_ptr().add(p), v);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The scalar [`Real::planes_to_cells`], for `f32` shapes the SSE path does not take.
+#[cfg(target_arch = "x86_64")]
+fn scalar_planes_to_cells(planes: &[&[f32]], cells: &mut [f32]) {
+    let c = planes.len();
+    for (ch, plane) in planes.iter().enumerate() {
+        for (p, &x) in plane.iter().enumerate().take(cells.len() / c) {
+            cells[p * c + ch] = x;
+        }
+    }
+}
+
+/// The scalar [`Real::cells_to_planes`], for `f32` shapes the SSE path does not take.
+#[cfg(target_arch = "x86_64")]
+fn scalar_cells_to_planes(cells: &[f32], planes: &mut [&mut [f32]]) {
+    let c = planes.len();
+    for (ch, plane) in planes.iter_mut().enumerate() {
+        for (p, o) in plane.iter_mut().enumerate().take(cells.len() / c) {
+            *o = cells[p * c + ch];
+        }
+    }
+}
+
+/// The transpose of four rows of four lanes.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn transpose4(r: [std::arch::x86_64::__m128; 4]) -> [std::arch::x86_64::__m128; 4] {
+    use std::arch::x86_64::*;
+    // SAFETY: SSE is part of the x86_64 baseline.
+    unsafe {
+        let (a, b) = (_mm_unpacklo_ps(r[0], r[1]), _mm_unpackhi_ps(r[0], r[1]));
+        let (c, d) = (_mm_unpacklo_ps(r[2], r[3]), _mm_unpackhi_ps(r[2], r[3]));
+        [_mm_movelh_ps(a, c), _mm_movehl_ps(c, a), _mm_movelh_ps(b, d), _mm_movehl_ps(d, b)]
+    }
+}
 
 /// Linear cell indices `r * W + c` of the four neighbours of each feature, `-1` where
 /// the neighbour is outside the `(H, W)` map; order `(r0, c0), (r0 + 1, c0),
@@ -249,15 +364,8 @@ fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features
     let work = |acc: &mut Vec<T>, (b, mut planes): (usize, Vec<&mut [T]>)| {
         let (p0, n) = (b * band_cells, planes[0].len());
         acc.resize(n * c, T::default());
-        // Tiles of TILE cells x all channels keep the strided side of the copies in L1.
-        for t0 in (0..n).step_by(TILE) {
-            let t1 = (t0 + TILE).min(n);
-            for (ch, plane) in bev.chunks_exact(hw).enumerate() {
-                for (p, &x) in (t0..t1).zip(&plane[p0 + t0..p0 + t1]) {
-                    acc[p * c + ch] = x;
-                }
-            }
-        }
+        let sources: Vec<&[T]> = bev.chunks_exact(hw).map(|plane| &plane[p0..p0 + n]).collect();
+        T::planes_to_cells(&sources, acc);
         let list = &entries[start[b]..start[b + 1]];
         for (i, e) in list.iter().enumerate() {
             if let Some(ahead) = list.get(i + PREFETCH_AHEAD) {
@@ -272,14 +380,7 @@ fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features
                 }
             }
         }
-        for t0 in (0..n).step_by(TILE) {
-            let t1 = (t0 + TILE).min(n);
-            for (ch, plane) in planes.iter_mut().enumerate() {
-                for (p, o) in (t0..t1).zip(&mut plane[t0..t1]) {
-                    *o = acc[p * c + ch];
-                }
-            }
-        }
+        T::cells_to_planes(acc, &mut planes);
     };
     threads::install(|| band_planes.into_par_iter().enumerate().for_each_init(Vec::new, work));
     out
@@ -452,9 +553,36 @@ mod tests {
     }
 
     #[test]
+    fn band_copies_are_transposes() {
+        // Shapes the SSE path takes (channels and cells multiples of 4, several tiles) and ones it does not.
+        for (c, n) in [(4, 4), (8, 36), (80, 3 * TILE + 4), (12, 7), (5, 40), (0, 0)] {
+            let planes: Vec<Vec<f32>> = (0..c).map(|ch| (0..n).map(|p| (ch * 1000 + p) as f32).collect()).collect();
+            let refs: Vec<&[f32]> = planes.iter().map(|p| &p[..]).collect();
+            let mut cells = vec![0.0f32; n * c];
+            f32::planes_to_cells(&refs, &mut cells);
+            for p in 0..n {
+                for ch in 0..c {
+                    assert_eq!(cells[p * c + ch], planes[ch][p], "c {c}, n {n}");
+                }
+            }
+            let mut back = vec![vec![0.0f32; n]; c];
+            let mut outs: Vec<&mut [f32]> = back.iter_mut().map(|p| &mut p[..]).collect();
+            f32::cells_to_planes(&cells, &mut outs);
+            assert_eq!(back, planes);
+        }
+    }
+
+    #[test]
     fn sparse_and_dense_paths_agree_bitwise() {
-        // 64 features on a 20x20 map is dense; the same features one by one are sparse.
-        let (c, h, w, k) = (19, 20, 20, 64);
+        for c in [19, 20] {
+            sparse_and_dense_agree(c);
+        }
+    }
+
+    /// 64 features on a 20x20 map is dense; the same features one by one are sparse. With
+    /// `c = 20` the band copies take the SSE path, with 19 the scalar one.
+    fn sparse_and_dense_agree(c: usize) {
+        let (h, w, k) = (20, 20, 64);
         let bev: Vec<f32> = (0..c * h * w).map(|i| (i as f32 * 0.37).sin()).collect();
         let rows: Vec<f64> = (0..k).map(|i| (i as f64 * 3.61) % 22.0 - 0.7).collect();
         let cols: Vec<f64> = (0..k).map(|i| (i as f64 * 5.37) % 21.0 - 0.5).collect();
