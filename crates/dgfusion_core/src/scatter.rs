@@ -63,7 +63,7 @@ impl Real for f32 {
         use std::arch::x86_64::*;
         let c = planes.len();
         let n = cells.len() / c.max(1);
-        if c % 4 != 0 || n % 4 != 0 || planes.iter().any(|p| p.len() < n) {
+        if !c.is_multiple_of(4) || !n.is_multiple_of(4) || planes.iter().any(|p| p.len() < n) {
             return scalar_planes_to_cells(planes, cells);
         }
         for t0 in (0..n).step_by(TILE) {
@@ -88,7 +88,7 @@ impl Real for f32 {
         use std::arch::x86_64::*;
         let c = planes.len();
         let n = cells.len() / c.max(1);
-        if c % 4 != 0 || n % 4 != 0 || planes.iter().any(|p| p.len() < n) {
+        if !c.is_multiple_of(4) || !n.is_multiple_of(4) || planes.iter().any(|p| p.len() < n) {
             return scalar_cells_to_planes(cells, planes);
         }
         for t0 in (0..n).step_by(TILE) {
