@@ -21,6 +21,11 @@ pub struct BevRect {
     /// Axis-aligned bounds `(x_min, y_min, x_max, y_max)` of the corners.
     aabb: [f64; 4],
     area: f64,
+    centre: Point,
+    /// `(cos yaw, sin yaw)`: the heading.
+    axis: Point,
+    /// Half sizes along the heading and its normal.
+    half: Point,
 }
 
 impl BevRect {
@@ -38,7 +43,22 @@ impl BevRect {
             aabb[2] = aabb[2].max(p[0]);
             aabb[3] = aabb[3].max(p[1]);
         }
-        BevRect { corners, aabb, area: 4.0 * hx * hy }
+        BevRect { corners, aabb, area: 4.0 * hx * hy, centre: [cx, cy], axis: [c, s], half: [hx, hy] }
+    }
+
+    /// An upper bound of the intersection area with `other`: the overlap of this
+    /// rectangle with `other`'s bounding rectangle in this one's frame. With `d` the
+    /// centre offset and `(c, s)` the relative rotation in that frame, `other` spans
+    /// `d_u +- (|c| hx' + |s| hy')` along the heading and `d_v +- (|s| hx' + |c| hy')` across.
+    pub fn overlap_bound(&self, other: &BevRect) -> f64 {
+        let [ca, sa] = self.axis;
+        let [cb, sb] = other.axis;
+        let (dx, dy) = (other.centre[0] - self.centre[0], other.centre[1] - self.centre[1]);
+        let (du, dv) = (dx * ca + dy * sa, dy * ca - dx * sa);
+        let (c, s) = ((ca * cb + sa * sb).abs(), (ca * sb - sa * cb).abs());
+        let (eu, ev) = (c * other.half[0] + s * other.half[1], s * other.half[0] + c * other.half[1]);
+        let overlap = |d: f64, e: f64, h: f64| ((d + e).min(h) - (d - e).max(-h)).max(0.0);
+        overlap(du, eu, self.half[0]) * overlap(dv, ev, self.half[1])
     }
 
     /// Footprint area in square metres.
@@ -391,6 +411,19 @@ mod tests {
             if ra.area() > 1e-3 {
                 prop_assert!((iou_bev(&a, &a) - 1.0).abs() < 1e-6);
             }
+        }
+
+        #[test]
+        fn overlap_bound_bounds_the_intersection(a in arb_box(), b in arb_box(), shift in 0.0f32..3.0) {
+            // Near pairs (b moved towards a) overlap often, so the bound is tested where it matters.
+            let b = Box3d { x: a.x + (b.x - a.x) * shift / 3.0, y: a.y + (b.y - a.y) * shift / 3.0, ..b };
+            let (ra, rb) = (BevRect::new(&a), BevRect::new(&b));
+            let inter = intersection_area(&ra, &rb);
+            let scale = 1e-9 * (1.0 + ra.area() + rb.area());
+            prop_assert!(inter <= ra.overlap_bound(&rb) + scale, "{} > {}", inter, ra.overlap_bound(&rb));
+            prop_assert!(inter <= rb.overlap_bound(&ra) + scale);
+            // Identical boxes: the bound is the area itself.
+            prop_assert!((ra.overlap_bound(&ra) - ra.area()).abs() <= scale);
         }
 
         #[test]

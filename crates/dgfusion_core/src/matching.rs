@@ -224,6 +224,11 @@ fn best_camera_above(lidar: &[Box3d], camera: &[Box3d], threshold: f32) -> Vec<(
                 }
                 for (t, _) in word.iter().enumerate().filter(|(_, &k)| k != 0) {
                     let j = cols.order[start + w * 8 + t];
+                    // The tighter bound in the LiDAR box's frame, with the same margins.
+                    let inter = (rl[i].overlap_bound(&rc[j]) * (1.0 + 1e-9) + 1e-12).min(area_l.min(rc[j].area()));
+                    if inter < floor * (area_l + rc[j].area() - inter) {
+                        continue;
+                    }
                     let v = iou::iou_rect(&rl[i], &rc[j]);
                     // Candidates come in x order: ties go to the lower index explicitly.
                     if v > best.1 || (v == best.1 && j < best.0) {
