@@ -103,6 +103,10 @@ def test_global_context_matches_formula_and_starts_as_identity():
         v = torch.einsum("dc,chw->dhw", gc.value.weight[:, :, 0, 0], fc[b]) + gc.value.bias[:, None, None]
         context = (v.flatten(1) * a).sum(1)
         torch.testing.assert_close(out[b], fc[b] + context[:, None, None], rtol=1e-5, atol=1e-5)
+    # The camera BEV map is channels-last in the model: same values, same layout out.
+    last = gc(fc.contiguous(memory_format=torch.channels_last))
+    torch.testing.assert_close(last, out, rtol=1e-6, atol=1e-6)
+    assert last.is_contiguous(memory_format=torch.channels_last)
 
 
 # --------------------------------------------------------------------------- key samples

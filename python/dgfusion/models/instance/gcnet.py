@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -32,9 +33,12 @@ class GlobalContext(nn.Module):
     def forward(self, camera_bev: torch.Tensor) -> torch.Tensor:
         """``camera_bev (B, C, H, W)`` -> ``(B, C, H, W)``."""
         b, c, h, w = camera_bev.shape
-        # The 1x1 key conv as a contraction: ~10x faster than a 1-channel conv on the CPU, any layout.
-        key = torch.einsum("bchw,c->bhw", camera_bev, self.key.weight.view(c).to(camera_bev.dtype)) + self.key.bias
-        attention = key.reshape(b, h * w).softmax(dim=-1).view(b, h, w)  # (B, H, W)
-        pooled = torch.einsum("bchw,bhw->bc", camera_bev, attention.to(camera_bev.dtype))  # (B, C)
-        context = self.value(pooled.view(b, c, 1, 1))  # (B, C, 1, 1)
-        return camera_bev + context
+        # Cells x channels as a view in either layout (channels-last: contiguous); the 1x1
+        # convs as matrix-vector products, several times faster than convs on the CPU.
+        cells = camera_bev.permute(0, 2, 3, 1).reshape(b, h * w, c)
+        dtype = camera_bev.dtype
+        key = torch.matmul(cells, self.key.weight.view(c).to(dtype)) + self.key.bias.to(dtype)  # (B, H * W)
+        attention = key.softmax(dim=-1)
+        pooled = torch.matmul(attention.unsqueeze(1), cells).squeeze(1)  # (B, C)
+        context = F.linear(pooled, self.value.weight.view(c, c).to(dtype), self.value.bias.to(dtype))
+        return camera_bev + context.view(b, c, 1, 1)
