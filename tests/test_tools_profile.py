@@ -58,8 +58,10 @@ def test_pair_profile_has_every_component():
         if name not in ("enhance_rest", "ifg_rest"):
             assert ms > 0, name
     assert dg["counts"]["LiDAR instances"] > 0 and dg["counts"]["camera instances"] > 0
-    # The stages are disjoint parts of the forward: they cannot sum to more than it.
-    assert sum(dg["stages_ms"][k] for k in TOP_STAGES) <= dg["total_ms"] * 1.05
+    # The stages are disjoint parts of the forward: they cannot sum to more than it (timed in
+    # the same runs); the whole forward of the ratio is timed without the timers.
+    assert sum(dg["stages_ms"][k] for k in TOP_STAGES) <= dg["timed_total_ms"] * 1.05
+    assert dg["total_ms"] > 0 and base["total_ms"] > 0
     assert result["ratio"] == dg["total_ms"] / base["total_ms"] > 0
     assert result["data"]["voxelisation_ms"] > 0 and result["data"]["num_points"] == 3000
     text = to_markdown(result)

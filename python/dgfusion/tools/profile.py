@@ -158,6 +158,7 @@ class ModelProfile:
     repeats: int
     counts: dict[str, float] = field(default_factory=dict)
     cpu_total_ms: float = float("nan")  # process CPU time of the forward (all threads): steadier on a busy machine
+    timed_total_ms: float = float("nan")  # the whole forward in the runs with the stage timers (the stages' sum is below it)
 
     def row_ms(self, stages: tuple[str, ...]) -> float | None:
         present = [s for s in stages if s in self.stages_ms]
@@ -187,18 +188,37 @@ def profile_models(models: dict[str, nn.Module], batch, *, repeats: int = 10, wa
                 for name, model in models.items():
                     timer = timers[name]
                     timer.take()
-                    cpu_start = time.process_time()
                     with timer.time("total"):
                         model(batch)
                     stages = timer.take()
-                    stages["cpu_total"] = time.process_time() - cpu_start
                     if i >= warmup:
                         per_run[name].append(stages)
                         counts[name].append(_instance_counts(model))
     finally:
         for timer in timers.values():
             timer.restore()
-    return {name: _summarise(name, per_run[name], counts[name]) for name in models}
+    whole = _time_whole(models, batch, repeats)
+    return {name: _summarise(name, per_run[name], counts[name], whole[name]) for name in models}
+
+
+def _time_whole(models: dict[str, nn.Module], batch, repeats: int) -> dict[str, list[tuple[float, float]]]:
+    """``(wall, process CPU)`` seconds of each model's whole forward, without the stage timers
+    (their hooks and syncs cost more in the model with more stages), models taking turns."""
+    out: dict[str, list[tuple[float, float]]] = {name: [] for name in models}
+    syncs = {}
+    for name, model in models.items():
+        device = next(model.parameters()).device
+        syncs[name] = (lambda d=device: torch.cuda.synchronize(d)) if device.type == "cuda" else (lambda: None)
+    with torch.no_grad():
+        for i in range(1 + repeats):
+            for name, model in models.items():
+                syncs[name]()
+                start, cpu_start = time.perf_counter(), time.process_time()
+                model(batch)
+                syncs[name]()
+                if i >= 1:  # one more warm-up: the models were just uninstrumented
+                    out[name].append((time.perf_counter() - start, time.process_time() - cpu_start))
+    return out
 
 
 def profile_model(model: nn.Module, batch, *, repeats: int = 10, warmup: int = 3, name: str = "") -> ModelProfile:
@@ -207,19 +227,23 @@ def profile_model(model: nn.Module, batch, *, repeats: int = 10, warmup: int = 3
     return profile_models({key: model}, batch, repeats=repeats, warmup=warmup)[key]
 
 
-def _summarise(name: str, per_run: list[dict[str, float]], counts: list[dict[str, float]]) -> ModelProfile:
-    """Medians over the runs in ms; ``enhance`` and ``ifg`` minus their timed parts become ``*_rest``."""
+def _summarise(
+    name: str, per_run: list[dict[str, float]], counts: list[dict[str, float]], whole: list[tuple[float, float]]
+) -> ModelProfile:
+    """Medians over the runs in ms; ``enhance`` and ``ifg`` minus their timed parts become ``*_rest``.
+    The whole forward's wall and CPU times come from the uninstrumented runs ``whole``."""
     labels = sorted({k for run in per_run for k in run})
     medians = {k: 1e3 * statistics.median(run.get(k, 0.0) for run in per_run) for k in labels}
-    total = medians.pop("total")
-    cpu_total = medians.pop("cpu_total", float("nan"))
+    timed_total = medians.pop("total")
+    total = 1e3 * statistics.median(wall for wall, _ in whole)
+    cpu_total = 1e3 * statistics.median(cpu for _, cpu in whole)
     if "enhance" in medians:
         inner = sum(medians.get(k, 0.0) for k in INSTANCE_STAGES)
         medians["enhance_rest"] = max(medians.pop("enhance") - inner, 0.0)
     if "ifg" in medians and any(k in medians for k in IFG_DETAIL):
         medians["ifg_rest"] = max(medians["ifg"] - sum(medians.get(k, 0.0) for k in IFG_DETAIL), 0.0)
     mean_counts = {k: statistics.fmean(c[k] for c in counts) for k in counts[0]} if counts and counts[0] else {}
-    return ModelProfile(name, medians, total, len(per_run), mean_counts, cpu_total)
+    return ModelProfile(name, medians, total, len(per_run), mean_counts, cpu_total, timed_total)
 
 
 def time_data(dataset, cfg, *, repeats: int = 5, index: int = 0) -> dict[str, float]:
@@ -315,7 +339,8 @@ def to_markdown(result: dict) -> str:
     base, dg = result["models"]["baseline"], result["models"]["dgfusion"]
     lines = [
         f"Latency per forward, batch 1, {result['device']} ({result['threads']} threads), "
-        f"median of {result['repeats']} after {result['warmup']} warm-up runs.",
+        f"median of {result['repeats']} after {result['warmup']} warm-up runs; the whole forward "
+        "timed in runs of their own, without the per-component timers.",
         "",
         "| Component | BEVFusion (baseline) [ms] | DGFusion [ms] |",
         "|---|---|---|",
@@ -474,6 +499,7 @@ def _profile_dict(p: ModelProfile) -> dict:
     return {
         "total_ms": p.total_ms,
         "cpu_total_ms": p.cpu_total_ms,
+        "timed_total_ms": p.timed_total_ms,
         "stages_ms": p.stages_ms,
         "rows_ms": {label: p.row_ms(stages) for label, stages in TABLE_ROWS if p.row_ms(stages) is not None},
         "counts": p.counts,
