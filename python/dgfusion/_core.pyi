@@ -48,6 +48,11 @@ def heatmap_peaks(
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64], npt.NDArray[np.int64]]:
     """``(logits, channels, cells)``, each ``(len(groups), k')``."""
 
+def bilinear_sample(
+    bev: npt.NDArray[np.float32], channels_last: bool, rows: npt.NDArray[np.float64], cols: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float32]:
+    """``(M, C)`` samples of ``bev`` (``(C, H, W)``, or ``(H, W, C)`` when ``channels_last``)."""
+
 def match_instances(
     lidar_boxes: npt.NDArray[np.float32],
     camera_boxes: npt.NDArray[np.float32],

@@ -15,6 +15,7 @@ pub mod iou;
 pub mod matching;
 pub mod nms;
 pub mod peaks;
+pub mod sample;
 pub mod scatter;
 pub mod threads;
 pub mod voxel;

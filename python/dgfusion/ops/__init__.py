@@ -14,11 +14,19 @@ from dgfusion.ops.geometry import (
     set_num_threads,
     voxelize,
 )
-from dgfusion.ops.instance import HeatmapPeaks, InstanceMatches, four_neighbour_scatter, heatmap_peaks, match_instances
+from dgfusion.ops.instance import (
+    HeatmapPeaks,
+    InstanceMatches,
+    bilinear_sample,
+    four_neighbour_scatter,
+    heatmap_peaks,
+    match_instances,
+)
 
 __all__ = [
     "HeatmapPeaks",
     "InstanceMatches",
+    "bilinear_sample",
     "boxes_iou_3d",
     "boxes_iou_bev",
     "boxes_iou_bev_aligned",

@@ -19,7 +19,7 @@ import torch
 from dgfusion import _core
 from dgfusion.ops._convert import as_array, device_of, is_torch, like
 
-__all__ = ["HeatmapPeaks", "InstanceMatches", "four_neighbour_scatter", "heatmap_peaks", "match_instances"]
+__all__ = ["HeatmapPeaks", "InstanceMatches", "bilinear_sample", "four_neighbour_scatter", "heatmap_peaks", "match_instances"]
 
 Array = np.ndarray | torch.Tensor
 
@@ -197,6 +197,27 @@ def heatmap_peaks(
     out = _core.heatmap_peaks(arr.reshape(-1, h, w), sizes * math.prod(lead), int(kernel), int(k), float(min_logit))
     shaped = (like(a.reshape(*lead, len(sizes), kk), torch_out, device) for a in out)
     return HeatmapPeaks(*shaped)
+
+
+# --- key samples --------------------------------------------------------------------------
+
+
+def bilinear_sample(bev: Array, rows: Array, cols: Array) -> Array:
+    """Bilinear samples ``(M, C)`` of ``bev (C, H, W)`` at continuous cells ``(rows, cols) (M,)``.
+
+    The values of ``torch.nn.functional.grid_sample(mode="bilinear", padding_mode="zeros",
+    align_corners=False)`` (a cell centre ``(r + 0.5, c + 0.5)`` returns that cell; zeros
+    outside the map), without autograd: IFG's key samples in eval mode. A channels-last
+    ``(C, H, W)`` view is read in place. Non-finite ``rows`` / ``cols`` are a ``ValueError``.
+    """
+    torch_out = is_torch(bev, rows, cols)
+    device = device_of(bev, rows, cols)
+    channels_last = False
+    if isinstance(bev, torch.Tensor) and bev.dim() == 3 and not bev.is_contiguous() and bev.permute(1, 2, 0).is_contiguous():
+        bev, channels_last = bev.permute(1, 2, 0), True  # (H, W, C) storage, read as it is
+    b = as_array(bev, "bev", ndim=3)
+    r, c = as_array(rows, "rows", dtype=np.float64).reshape(-1), as_array(cols, "cols", dtype=np.float64).reshape(-1)
+    return like(_core.bilinear_sample(b, channels_last, r, c), torch_out, device)
 
 
 # --- four-neighbour scatter -------------------------------------------------------------

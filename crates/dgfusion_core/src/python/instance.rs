@@ -1,4 +1,4 @@
-//! Bindings of the instance kernels: heatmap peaks, DIPM matching and the four-neighbour scatter.
+//! Bindings of the instance kernels: heatmap peaks, key samples, DIPM matching and the four-neighbour scatter.
 //!
 //! The Python wrapper `dgfusion.ops.instance` converts and validates shapes; these
 //! functions only move arrays across and release the GIL around the kernels.
@@ -10,6 +10,7 @@ use crate::boxes::boxes_from_rows;
 use crate::grouping::{GroupTable, Strategy};
 use crate::matching::{self, Instances};
 use crate::peaks;
+use crate::sample::{self, StridedMap};
 use crate::scatter::{self, CellPlan, Real};
 
 /// `(N, 2)` int64 array of index pairs.
@@ -181,7 +182,26 @@ fn heatmap_peaks<'py>(
     ))
 }
 
+/// `bev` is `(C, H, W)`, or `(H, W, C)` when `channels_last`.
+#[pyfunction]
+fn bilinear_sample<'py>(
+    py: Python<'py>,
+    bev: PyReadonlyArray3<'py, f32>,
+    channels_last: bool,
+    rows: PyReadonlyArray1<'py, f64>,
+    cols: PyReadonlyArray1<'py, f64>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let s = bev.shape();
+    let (c, h, w) = if channels_last { (s[2], s[0], s[1]) } else { (s[0], s[1], s[2]) };
+    let strides = if channels_last { [1, w * c, c] } else { [h * w, w, 1] };
+    let map = StridedMap { values: bev.as_slice()?, channels: c, height: h, width: w, strides };
+    let (r, cc) = (rows.as_slice()?, cols.as_slice()?);
+    let out = sample::bilinear_sample(&map, r, cc)?;
+    Ok(PyArray1::from_vec(py, out).reshape([r.len(), c])?.into_any())
+}
+
 pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(bilinear_sample, m)?)?;
     m.add_function(wrap_pyfunction!(heatmap_peaks, m)?)?;
     m.add_function(wrap_pyfunction!(match_instances, m)?)?;
     m.add_function(wrap_pyfunction!(four_neighbour_cell_plan, m)?)?;

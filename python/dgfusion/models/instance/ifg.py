@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dgfusion import ops
 from dgfusion.conventions import BevGrid
 from dgfusion.models.instance.centerpoint import CenterPointHead, Proposals, decode_proposals
 from dgfusion.models.instance.config import DGFusionConfig
@@ -84,6 +85,10 @@ def sample_bev(bev: torch.Tensor, xy: torch.Tensor, grid: BevGrid) -> torch.Tens
     is zero-padded. Half-precision maps are sampled in float32 (as autocast does), so
     the coordinates never lose precision; float64 stays float64.
     """
+    if bev.device.type == "cpu" and bev.dtype == torch.float32 and not (torch.is_grad_enabled() and bev.requires_grad):
+        # Eval: the same values in one Rust pass (grid_sample's set-up dominates for a few hundred points).
+        rc = grid.to_cell(xy.to(torch.float64))
+        return ops.bilinear_sample(bev, rc[:, 0], rc[:, 1])
     dtype = torch.float64 if bev.dtype == torch.float64 else torch.float32
     g = grid.to_grid_sample(xy.to(dtype)).view(1, 1, -1, 2)
     out = F.grid_sample(bev.unsqueeze(0).to(dtype), g, mode="bilinear", padding_mode="zeros", align_corners=False)
