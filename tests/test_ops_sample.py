@@ -60,3 +60,16 @@ def test_ifg_key_samples_take_the_same_values_with_and_without_autograd():
         slow = sample_bev(leaf, xy, grid)  # grid_sample, differentiable
         assert slow.requires_grad and not fast.requires_grad
         torch.testing.assert_close(fast, slow.detach(), rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("strategy", ["center", "center_midpoints", "center_vertices", "center_vertices_midpoints"])
+def test_key_points_and_cells_agree_for_numpy_and_torch(strategy):
+    from dgfusion.models.instance.ifg import key_sample_points
+
+    boxes = torch.tensor([[1.0, -2.0, 0.3, 4.0, 2.0, 1.5, 0.7, 0.0, 0.0], [-3.0, 5.0, 0.0, 0.8, 0.6, 1.7, -2.9, 1.0, 1.0]], dtype=torch.float64)
+    want = key_sample_points(boxes, strategy)
+    got = key_sample_points(boxes.numpy(), strategy)
+    assert isinstance(got, np.ndarray) and got.shape == tuple(want.shape)
+    np.testing.assert_allclose(got, want.numpy(), rtol=0, atol=1e-12)
+    grid = BevGrid(x_min=-8.0, y_min=-6.0, x_max=8.0, y_max=6.0, cell=0.5)
+    np.testing.assert_allclose(grid.to_cell(got), grid.to_cell(want).numpy(), rtol=0, atol=1e-12)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 CLASS_NAMES: tuple[str, ...] = (
@@ -75,15 +76,16 @@ class BevGrid:
     def width(self) -> int:
         return int(round((self.x_max - self.x_min) / self.cell))
 
-    def to_cell(self, xy: torch.Tensor) -> torch.Tensor:
-        """Metric ``(..., 2)`` points ``(x, y)`` -> continuous ``(..., 2)`` cells ``(row, col)``.
+    def to_cell(self, xy: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+        """Metric ``(..., 2)`` points ``(x, y)`` -> continuous ``(..., 2)`` cells ``(row, col)``
+        (a tensor or, for a numpy array, an array).
 
         This is the paper's Absl_to_Rela. Cell ``(r, c)`` covers
         ``[r, r + 1) x [c, c + 1)``; its centre is ``(r + 0.5, c + 0.5)``.
         """
         row = (xy[..., 1] - self.y_min) / self.cell
         col = (xy[..., 0] - self.x_min) / self.cell
-        return torch.stack((row, col), dim=-1)
+        return (np.stack if isinstance(xy, np.ndarray) else torch.stack)((row, col), -1)
 
     def to_metric(self, rc: torch.Tensor) -> torch.Tensor:
         """Continuous ``(..., 2)`` cells ``(row, col)`` -> metric ``(..., 2)`` points ``(x, y)``."""

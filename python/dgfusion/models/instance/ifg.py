@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -55,8 +56,8 @@ class IFGOutput:
     camera: list[Instances]
 
 
-def key_sample_points(boxes: torch.Tensor, strategy: str) -> torch.Tensor:
-    """Metric BEV key samples ``(N, S, 2)`` of ``boxes (N, >=7)``.
+def key_sample_points(boxes: torch.Tensor | np.ndarray, strategy: str) -> torch.Tensor | np.ndarray:
+    """Metric BEV key samples ``(N, S, 2)`` of ``boxes (N, >=7)`` (a tensor, or an array for an array).
 
     With heading ``u = (cos yaw, sin yaw)`` and left normal ``v = (-sin yaw, cos yaw)``,
     the rotated rectangle has vertices ``c +- dx/2 u +- dy/2 v`` (order front-left,
@@ -65,19 +66,27 @@ def key_sample_points(boxes: torch.Tensor, strategy: str) -> torch.Tensor:
     """
     if strategy not in NUM_KEY_SAMPLES:
         raise ValueError(f"key_samples: expected one of {sorted(NUM_KEY_SAMPLES)}, got {strategy!r}")
+    xp = np if isinstance(boxes, np.ndarray) else torch
     centre = boxes[:, 0:2]
-    cos, sin = torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])
-    half_u = torch.stack((cos, sin), dim=-1) * (boxes[:, 3:4] / 2)
-    half_v = torch.stack((-sin, cos), dim=-1) * (boxes[:, 4:5] / 2)
+    cos, sin = xp.cos(boxes[:, 6]), xp.sin(boxes[:, 6])
+    half_u = xp.stack((cos, sin), -1) * (boxes[:, 3:4] / 2)
+    half_v = xp.stack((-sin, cos), -1) * (boxes[:, 4:5] / 2)
     points = [centre]
     if "vertices" in strategy:
         points += [centre + half_u + half_v, centre + half_u - half_v, centre - half_u - half_v, centre - half_u + half_v]
     if "midpoints" in strategy:
         points += [centre + half_u, centre - half_u, centre + half_v, centre - half_v]
-    return torch.stack(points, dim=1)
+    return xp.stack(points, 1)
 
 
-def sample_bev(bev: torch.Tensor, xy: torch.Tensor, grid: BevGrid) -> torch.Tensor:
+def _sampled_in_rust(bev: torch.Tensor) -> bool:
+    """True where no gradient is needed from a float32 CPU map (eval): there
+    :func:`dgfusion.ops.bilinear_sample` gives grid_sample's values at a fraction of its
+    set-up, and the key points are computed in numpy (microseconds an op, not tens)."""
+    return bev.device.type == "cpu" and bev.dtype == torch.float32 and not (torch.is_grad_enabled() and bev.requires_grad)
+
+
+def sample_bev(bev: torch.Tensor, xy: torch.Tensor | np.ndarray, grid: BevGrid) -> torch.Tensor:
     """Bilinear samples of one map ``bev (C, H, W)`` at metric points ``xy (M, 2)`` -> ``(M, C)``.
 
     ``grid_sample`` with ``align_corners=False`` on :meth:`BevGrid.to_grid_sample`
@@ -85,9 +94,9 @@ def sample_bev(bev: torch.Tensor, xy: torch.Tensor, grid: BevGrid) -> torch.Tens
     is zero-padded. Half-precision maps are sampled in float32 (as autocast does), so
     the coordinates never lose precision; float64 stays float64.
     """
-    if bev.device.type == "cpu" and bev.dtype == torch.float32 and not (torch.is_grad_enabled() and bev.requires_grad):
-        # Eval: the same values in one Rust pass (grid_sample's set-up dominates for a few hundred points).
-        rc = grid.to_cell(xy.to(torch.float64))
+    if _sampled_in_rust(bev):
+        points = xy.detach().cpu().double().numpy() if isinstance(xy, torch.Tensor) else np.asarray(xy, np.float64)
+        rc = grid.to_cell(points)
         return ops.bilinear_sample(bev, rc[:, 0], rc[:, 1])
     dtype = torch.float64 if bev.dtype == torch.float64 else torch.float32
     g = grid.to_grid_sample(xy.to(dtype)).view(1, 1, -1, 2)
@@ -97,6 +106,8 @@ def sample_bev(bev: torch.Tensor, xy: torch.Tensor, grid: BevGrid) -> torch.Tens
 
 def instance_features(bev: torch.Tensor, boxes: torch.Tensor, strategy: str, grid: BevGrid) -> torch.Tensor:
     """Concatenated key-sample features ``(N, S * C)`` of ``boxes (N, 9)`` on ``bev (C, H, W)``."""
+    if _sampled_in_rust(bev):
+        boxes = boxes.detach().cpu().double().numpy()
     points = key_sample_points(boxes, strategy)  # (N, S, 2)
     n, s, _ = points.shape
     return sample_bev(bev, points.reshape(n * s, 2), grid).reshape(n, s * bev.shape[0])
