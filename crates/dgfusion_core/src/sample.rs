@@ -9,6 +9,7 @@
 //!
 //! with `x = 0` outside the map, so a cell centre returns that cell's value.
 
+use crate::cells::check_cells;
 use crate::error::{Error, Result};
 
 /// A map of `channels x height x width` values at element strides `(channel, row, col)`:
@@ -39,15 +40,7 @@ impl StridedMap<'_> {
 /// Non-finite coordinates are an error naming `rows` or `cols`.
 pub fn bilinear_sample(map: &StridedMap, rows: &[f64], cols: &[f64]) -> Result<Vec<f32>> {
     map.check()?;
-    if rows.len() != cols.len() {
-        return Err(Error::invalid("cols", format!("expected {} values (one per row), got {}", rows.len(), cols.len())));
-    }
-    if let Some(m) = rows.iter().position(|v| !v.is_finite()) {
-        return Err(Error::invalid("rows", format!("value {m} is not finite ({})", rows[m])));
-    }
-    if let Some(m) = cols.iter().position(|v| !v.is_finite()) {
-        return Err(Error::invalid("cols", format!("value {m} is not finite ({})", cols[m])));
-    }
+    check_cells(rows, cols)?;
     let c = map.channels;
     let mut out = vec![0.0f32; rows.len() * c];
     let [sc, sr, sw] = map.strides;

@@ -20,6 +20,7 @@ use std::ops::{Add, AddAssign, Mul};
 
 use rayon::prelude::*;
 
+use crate::cells::check_cells;
 use crate::error::{Error, Result};
 use crate::threads;
 
@@ -158,18 +159,9 @@ const NEIGHBOURS: [(f64, f64); 4] = [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1
 
 /// Plans the neighbours of continuous cells `(rows[k], cols[k])` on an `(height, width)` map.
 ///
-/// Non-finite coordinates are an error naming `rows` or `cols` (a NaN centre has no
-/// neighbours to pick, and silently dropping it would hide a bug upstream).
+/// Non-finite coordinates are an error naming `rows` or `cols` ([`check_cells`]).
 pub fn cell_plan(rows: &[f64], cols: &[f64], height: usize, width: usize) -> Result<CellPlan> {
-    if rows.len() != cols.len() {
-        return Err(Error::invalid("cols", format!("expected {} values (one per row), got {}", rows.len(), cols.len())));
-    }
-    if let Some(k) = rows.iter().position(|v| !v.is_finite()) {
-        return Err(Error::invalid("rows", format!("value {k} is not finite ({})", rows[k])));
-    }
-    if let Some(k) = cols.iter().position(|v| !v.is_finite()) {
-        return Err(Error::invalid("cols", format!("value {k} is not finite ({})", cols[k])));
-    }
+    check_cells(rows, cols)?;
     let (h, w) = (height as f64, width as f64);
     let cells = rows
         .iter()
