@@ -9,6 +9,7 @@
 //! z at the box centre, `dx` along the heading, yaw counter-clockwise from +x.
 
 pub mod boxes;
+pub mod buffers;
 pub mod cells;
 pub mod error;
 pub mod grouping;

@@ -16,10 +16,12 @@
 //! Parallel loops split bands of map rows (forward) or features (backward), which
 //! never share an output element.
 
+use std::mem::MaybeUninit;
 use std::ops::{Add, AddAssign, Mul};
 
 use rayon::prelude::*;
 
+use crate::buffers::buffer;
 use crate::cells::check_cells;
 use crate::error::{Error, Result};
 use crate::threads;
@@ -41,14 +43,15 @@ pub trait Real: Copy + Default + Send + Sync + PartialEq + Add<Output = Self> + 
         }
     }
 
-    /// The inverse copy: `planes[ch][p] = cells[p * C + ch]`.
-    fn cells_to_planes(cells: &[Self], planes: &mut [&mut [Self]]) {
+    /// The inverse copy: `planes[ch][p] = cells[p * C + ch]`, into planes not yet
+    /// written (the output map is not zeroed first: every value is written here).
+    fn cells_to_planes(cells: &[Self], planes: &mut [&mut [MaybeUninit<Self>]]) {
         let c = planes.len();
         for t0 in (0..cells.len() / c.max(1)).step_by(TILE) {
             let t1 = (t0 + TILE).min(cells.len() / c);
             for (ch, plane) in planes.iter_mut().enumerate() {
                 for (p, o) in (t0..t1).zip(&mut plane[t0..t1]) {
-                    *o = cells[p * c + ch];
+                    o.write(cells[p * c + ch]);
                 }
             }
         }
@@ -85,7 +88,7 @@ impl Real for f32 {
     }
 
     #[cfg(target_arch = "x86_64")]
-    fn cells_to_planes(cells: &[f32], planes: &mut [&mut [f32]]) {
+    fn cells_to_planes(cells: &[f32], planes: &mut [&mut [MaybeUninit<f32>]]) {
         use std::arch::x86_64::*;
         let c = planes.len();
         let n = cells.len() / c.max(1);
@@ -100,7 +103,7 @@ impl Real for f32 {
                     unsafe {
                         let r: [__m128; 4] = std::array::from_fn(|j| _mm_loadu_ps(cells.as_ptr().add((p + j) * c + ch)));
                         for (i, v) in transpose4(r).into_iter().enumerate() {
-                            _mm_storeu_ps(planes[ch + i].as_mut_ptr().add(p), v);
+                            _mm_storeu_ps(planes[ch + i].as_mut_ptr().add(p).cast::<f32>(), v);
                         }
                     }
                 }
@@ -122,11 +125,11 @@ fn scalar_planes_to_cells(planes: &[&[f32]], cells: &mut [f32]) {
 
 /// The scalar [`Real::cells_to_planes`], for `f32` shapes the SSE path does not take.
 #[cfg(target_arch = "x86_64")]
-fn scalar_cells_to_planes(cells: &[f32], planes: &mut [&mut [f32]]) {
+fn scalar_cells_to_planes(cells: &[f32], planes: &mut [&mut [MaybeUninit<f32>]]) {
     let c = planes.len();
     for (ch, plane) in planes.iter_mut().enumerate() {
         for (p, o) in plane.iter_mut().enumerate().take(cells.len() / c) {
-            *o = cells[p * c + ch];
+            o.write(cells[p * c + ch]);
         }
     }
 }
@@ -155,23 +158,23 @@ pub struct CellPlan {
 }
 
 /// Offsets `(dr, dc)` of the four neighbours, in the plan's order.
-const NEIGHBOURS: [(f64, f64); 4] = [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)];
+const NEIGHBOURS: [(i64, i64); 4] = [(0, 0), (1, 0), (0, 1), (1, 1)];
 
 /// Plans the neighbours of continuous cells `(rows[k], cols[k])` on an `(height, width)` map.
 ///
 /// Non-finite coordinates are an error naming `rows` or `cols` ([`check_cells`]).
 pub fn cell_plan(rows: &[f64], cols: &[f64], height: usize, width: usize) -> Result<CellPlan> {
     check_cells(rows, cols)?;
-    let (h, w) = (height as f64, width as f64);
+    let (h, w) = (height as i64, width as i64);
     let cells = rows
         .iter()
         .zip(cols)
         .map(|(&row, &col)| {
-            let (r0, c0) = (row.floor(), col.floor());
+            let (r0, c0) = (floor_near(row, h), floor_near(col, w));
             NEIGHBOURS.map(|(dr, dc)| {
                 let (r, c) = (r0 + dr, c0 + dc);
-                if r >= 0.0 && r < h && c >= 0.0 && c < w {
-                    r as i64 * width as i64 + c as i64
+                if r >= 0 && r < h && c >= 0 && c < w {
+                    r * w + c
                 } else {
                     -1
                 }
@@ -179,6 +182,19 @@ pub fn cell_plan(rows: &[f64], cols: &[f64], height: usize, width: usize) -> Res
         })
         .collect();
     Ok(CellPlan { height, width, cells })
+}
+
+/// `floor(x)` for `-1 <= x < n` (the only values whose neighbours `floor(x)` and
+/// `floor(x) + 1` can lie in `[0, n)`), else `-2`, whose neighbours are both outside.
+/// Truncation plus a correction: without SSE4.1 `f64::floor` is a libm call, which
+/// made the plan a tenth of the scatter.
+#[inline]
+fn floor_near(x: f64, n: i64) -> i64 {
+    if !(x >= -1.0 && x < n as f64) {
+        return -2;
+    }
+    let t = x as i64;
+    t - ((t as f64) > x) as i64
 }
 
 /// Features per parallel job of the backward.
@@ -244,30 +260,11 @@ pub fn scatter_forward<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, fea
     }
     let row_bytes = plan.width * channels * std::mem::size_of::<T>();
     let band_rows = (BAND_BYTES / row_bytes.max(1)).clamp(1, plan.height);
-    Ok(forward_banded(bev, channels, plan, features, weights, band_rows))
+    forward_banded(bev, channels, plan, features, weights, band_rows)
 }
 
 /// Cells per tile of the band copies between `(C, cells)` and `(cells, C)`.
 const TILE: usize = 32;
-
-/// A zeroed vector of `len` values. On Linux, buffers of several MiB ask for
-/// transparent huge pages: first-touch faults on 4 KiB pages cost more than the
-/// writes that follow (the same reasoning as the voxeliser's buffers).
-fn huge_page_zeros<T: Real>(len: usize) -> Vec<T> {
-    let v = vec![T::default(); len];
-    #[cfg(target_os = "linux")]
-    {
-        const HUGE: usize = 2 << 20;
-        let (start, bytes) = (v.as_ptr() as usize, len * std::mem::size_of::<T>());
-        let (lo, hi) = (start.next_multiple_of(HUGE), (start + bytes) / HUGE * HUGE);
-        if hi > lo {
-            // SAFETY: [lo, hi) lies inside this vector's allocation; MADV_HUGEPAGE only changes
-            // how the kernel backs pages not touched yet and fails harmlessly when unsupported.
-            unsafe { libc::madvise(lo as *mut libc::c_void, hi - lo, libc::MADV_HUGEPAGE) };
-        }
-    }
-    v
-}
 
 /// Bytes of the cell-major accumulator of one band of rows (fits a 2 MiB L2 with room
 /// for the streams around it).
@@ -290,7 +287,7 @@ struct Entry {
 /// of `C` values), and the band is copied back into the `(C, H, W)` output while it
 /// is hot. So `bev` and `features` are read once, the output is written once, and the
 /// only strided accesses stay in cache.
-fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features: &[T], weights: &[T], band_rows: usize) -> Vec<T> {
+fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features: &[T], weights: &[T], band_rows: usize) -> Result<Vec<T>> {
     let (h, w, c) = (plan.height, plan.width, channels);
     let hw = h * w;
     let band_cells = band_rows * w;
@@ -342,9 +339,9 @@ fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features
         }
     }
     // Each band owns its rows of every output plane.
-    let mut out = huge_page_zeros::<T>(bev.len());
-    let mut band_planes: Vec<Vec<&mut [T]>> = (0..bands).map(|_| Vec::with_capacity(c)).collect();
-    for plane in out.chunks_mut(hw) {
+    let mut out: Vec<T> = buffer(bev.len(), "bev")?;
+    let mut band_planes: Vec<Vec<&mut [MaybeUninit<T>]>> = (0..bands).map(|_| Vec::with_capacity(c)).collect();
+    for plane in out.spare_capacity_mut()[..bev.len()].chunks_mut(hw) {
         let mut rest = plane;
         for planes in band_planes.iter_mut() {
             let len = band_cells.min(rest.len());
@@ -353,7 +350,7 @@ fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features
             rest = tail;
         }
     }
-    let work = |acc: &mut Vec<T>, (b, mut planes): (usize, Vec<&mut [T]>)| {
+    let work = |acc: &mut Vec<T>, (b, mut planes): (usize, Vec<&mut [MaybeUninit<T>]>)| {
         let (p0, n) = (b * band_cells, planes[0].len());
         acc.resize(n * c, T::default());
         let sources: Vec<&[T]> = bev.chunks_exact(hw).map(|plane| &plane[p0..p0 + n]).collect();
@@ -375,7 +372,10 @@ fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features
         T::cells_to_planes(acc, &mut planes);
     };
     threads::install(|| band_planes.into_par_iter().enumerate().for_each_init(Vec::new, work));
-    out
+    // SAFETY: the bands cover every row of every plane, and `cells_to_planes` wrote each
+    // value of its band's rows.
+    unsafe { out.set_len(bev.len()) };
+    Ok(out)
 }
 
 /// Features listed ahead of the one being added whose rows are prefetched (the list
@@ -529,6 +529,12 @@ mod tests {
         assert!(cell_plan(&[0.0], &[f64::INFINITY], 3, 3).unwrap_err().to_string().starts_with("cols:"));
         assert!(cell_plan(&[0.0], &[], 3, 3).unwrap_err().to_string().starts_with("cols:"));
         assert_eq!(cell_plan(&[1e30, -1e30], &[0.0, 0.0], 3, 3).unwrap().cells, vec![[-1; 4]; 2]);
+        // The truncating floor agrees with f64::floor wherever a neighbour can be inside.
+        let edges = [-1.0, -1.0 + 1e-16, -1e-300, -0.0, 0.0, 1e-300, 0.5, 1.0 - 1e-16, 1.0, 2.5, 3.0 - 1e-15, 3.0, 3.5, -1.0 - 1e-15];
+        for x in edges.into_iter().chain((0..4000).map(|i| i as f64 / 1000.0 - 1.0)) {
+            let want = if (-1.0..3.0).contains(&x) { x.floor() as i64 } else { -2 };
+            assert_eq!(floor_near(x, 3), want, "{x}");
+        }
     }
 
     #[test]
@@ -557,9 +563,11 @@ mod tests {
                     assert_eq!(cells[p * c + ch], planes[ch][p], "c {c}, n {n}");
                 }
             }
-            let mut back = vec![vec![0.0f32; n]; c];
-            let mut outs: Vec<&mut [f32]> = back.iter_mut().map(|p| &mut p[..]).collect();
+            let mut back = vec![vec![MaybeUninit::new(-1.0f32); n]; c];
+            let mut outs: Vec<&mut [MaybeUninit<f32>]> = back.iter_mut().map(|p| &mut p[..]).collect();
             f32::cells_to_planes(&cells, &mut outs);
+            // SAFETY: initialised above (and overwritten by the copy).
+            let back: Vec<Vec<f32>> = back.iter().map(|p| p.iter().map(|v| unsafe { v.assume_init() }).collect()).collect();
             assert_eq!(back, planes);
         }
     }
@@ -591,7 +599,7 @@ mod tests {
         }
         assert_eq!(dense, sparse);
         for band_rows in [1, 2, 3, 7, 20] {
-            assert_eq!(forward_banded(&bev, c, &plan, &f, &wt, band_rows), sparse, "bands of {band_rows} rows");
+            assert_eq!(forward_banded(&bev, c, &plan, &f, &wt, band_rows).unwrap(), sparse, "bands of {band_rows} rows");
         }
         let g: Vec<f32> = (0..c * h * w).map(|i| (i as f32 * 0.7).cos()).collect();
         let (gf, gw) = scatter_backward(&g, c, &plan, &f, &wt).unwrap();
