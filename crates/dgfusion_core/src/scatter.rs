@@ -166,21 +166,18 @@ const NEIGHBOURS: [(i64, i64); 4] = [(0, 0), (1, 0), (0, 1), (1, 1)];
 pub fn cell_plan(rows: &[f64], cols: &[f64], height: usize, width: usize) -> Result<CellPlan> {
     check_cells(rows, cols)?;
     let (h, w) = (height as i64, width as i64);
-    let cells = rows
-        .iter()
-        .zip(cols)
-        .map(|(&row, &col)| {
-            let (r0, c0) = (floor_near(row, h), floor_near(col, w));
-            NEIGHBOURS.map(|(dr, dc)| {
-                let (r, c) = (r0 + dr, c0 + dc);
-                if r >= 0 && r < h && c >= 0 && c < w {
-                    r * w + c
-                } else {
-                    -1
-                }
-            })
+    let mut cells = buffer(rows.len(), "rows")?;
+    cells.extend(rows.iter().zip(cols).map(|(&row, &col)| {
+        let (r0, c0) = (floor_near(row, h), floor_near(col, w));
+        NEIGHBOURS.map(|(dr, dc)| {
+            let (r, c) = (r0 + dr, c0 + dc);
+            if r >= 0 && r < h && c >= 0 && c < w {
+                r * w + c
+            } else {
+                -1
+            }
         })
-        .collect();
+    }));
     Ok(CellPlan { height, width, cells })
 }
 
