@@ -47,8 +47,8 @@ class DemoSettings:
     batch_size: int = 1
     lr: float = 2.0e-3
     warmup_steps: int = 5
-    profile_repeats: int = 3
-    profile_warmup: int = 1
+    profile_repeats: int = 11  # medians of 11: a few seconds, steadier on a busy machine
+    profile_warmup: int = 2
     seed: int = 0
     device: str = "cpu"
     progress: bool = True
