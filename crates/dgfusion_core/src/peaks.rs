@@ -105,7 +105,7 @@ fn top_peaks_with(
 fn rank_group(peaks: &[Vec<(f32, usize)>], area: usize, logits: &mut [f32], channels: &mut [i64], cells: &mut [i64]) {
     let mut ranked: Vec<(f32, usize, usize)> =
         peaks.iter().enumerate().flat_map(|(c, list)| list.iter().map(move |&(v, p)| (v, c, p))).collect();
-    // Stable on (channel, cell), which the lists already follow within a channel.
+    // Descending logit; ties: lower channel, then lower cell.
     ranked.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
     ranked.truncate(logits.len());
     let taken = |c: usize, p: usize| peaks[c].iter().any(|&(_, q)| q == p);
