@@ -1,8 +1,8 @@
-"""Instance ops on the Rust core: heatmap peaks (proposal decoding), DIPM matching and the
-IGPE four-neighbour scatter.
+"""Instance ops on the Rust core: heatmap peaks (proposal decoding), key samples, DIPM
+matching and the IGPE four-neighbour scatter.
 
 numpy in gives numpy out; a torch tensor in gives tensors out on the input's device.
-Both ops give bit-identical output for any :func:`dgfusion.ops.set_num_threads` value.
+Every op gives bit-identical output for any :func:`dgfusion.ops.set_num_threads` value.
 """
 
 from __future__ import annotations

@@ -178,10 +178,8 @@ def profile_models(models: dict[str, nn.Module], batch, *, repeats: int = 10, wa
     counts: dict[str, list[dict[str, float]]] = {name: [] for name in models}
     try:
         for name, model in models.items():
-            device = next(model.parameters()).device
-            sync = (lambda d=device: torch.cuda.synchronize(d)) if device.type == "cuda" else (lambda: None)
             model.eval()
-            timers[name] = StageTimer(sync)
+            timers[name] = StageTimer(_sync_of(model))
             instrument(model, timers[name])
         with torch.no_grad():
             for i in range(warmup + repeats):
@@ -201,14 +199,17 @@ def profile_models(models: dict[str, nn.Module], batch, *, repeats: int = 10, wa
     return {name: _summarise(name, per_run[name], counts[name], whole[name]) for name in models}
 
 
+def _sync_of(model: nn.Module) -> Callable[[], None]:
+    """Waits for the model's device: ``torch.cuda.synchronize`` on a GPU, nothing on the CPU."""
+    device = next(model.parameters()).device
+    return (lambda: torch.cuda.synchronize(device)) if device.type == "cuda" else (lambda: None)
+
+
 def _time_whole(models: dict[str, nn.Module], batch, repeats: int) -> dict[str, list[tuple[float, float]]]:
     """``(wall, process CPU)`` seconds of each model's whole forward, without the stage timers
     (their hooks and syncs cost more in the model with more stages), models taking turns."""
     out: dict[str, list[tuple[float, float]]] = {name: [] for name in models}
-    syncs = {}
-    for name, model in models.items():
-        device = next(model.parameters()).device
-        syncs[name] = (lambda d=device: torch.cuda.synchronize(d)) if device.type == "cuda" else (lambda: None)
+    syncs = {name: _sync_of(model) for name, model in models.items()}
     with torch.no_grad():
         for i in range(1 + repeats):
             for name, model in models.items():
