@@ -32,30 +32,49 @@ pub trait Real: Copy + Default + Send + Sync + PartialEq + Add<Output = Self> + 
     /// the `(C, cells)` -> `(cells, C)` copy of the dense forward, in tiles of [`TILE`]
     /// cells so that the strided side stays in L1.
     fn planes_to_cells(planes: &[&[Self]], cells: &mut [Self]) {
-        let c = planes.len();
-        for t0 in (0..cells.len() / c.max(1)).step_by(TILE) {
-            let t1 = (t0 + TILE).min(cells.len() / c);
-            for (ch, plane) in planes.iter().enumerate() {
-                for (p, &x) in (t0..t1).zip(&plane[t0..t1]) {
-                    cells[p * c + ch] = x;
-                }
-            }
-        }
+        tiled_planes_to_cells(planes, cells)
     }
 
     /// The inverse copy: `planes[ch][p] = cells[p * C + ch]`, into planes not yet
     /// written (the output map is not zeroed first: every value is written here).
     fn cells_to_planes(cells: &[Self], planes: &mut [&mut [MaybeUninit<Self>]]) {
-        let c = planes.len();
-        for t0 in (0..cells.len() / c.max(1)).step_by(TILE) {
-            let t1 = (t0 + TILE).min(cells.len() / c);
-            for (ch, plane) in planes.iter_mut().enumerate() {
-                for (p, o) in (t0..t1).zip(&mut plane[t0..t1]) {
-                    o.write(cells[p * c + ch]);
-                }
+        tiled_cells_to_planes(cells, planes)
+    }
+}
+
+/// The portable [`Real::planes_to_cells`].
+fn tiled_planes_to_cells<T: Copy>(planes: &[&[T]], cells: &mut [T]) {
+    let c = planes.len();
+    let n = cells.len() / c.max(1);
+    for t0 in (0..n).step_by(TILE) {
+        let t1 = (t0 + TILE).min(n);
+        for (ch, plane) in planes.iter().enumerate() {
+            for (p, &x) in (t0..t1).zip(&plane[t0..t1]) {
+                cells[p * c + ch] = x;
             }
         }
     }
+}
+
+/// The portable [`Real::cells_to_planes`].
+fn tiled_cells_to_planes<T: Copy>(cells: &[T], planes: &mut [&mut [MaybeUninit<T>]]) {
+    let c = planes.len();
+    let n = cells.len() / c.max(1);
+    for t0 in (0..n).step_by(TILE) {
+        let t1 = (t0 + TILE).min(n);
+        for (ch, plane) in planes.iter_mut().enumerate() {
+            for (p, o) in (t0..t1).zip(&mut plane[t0..t1]) {
+                o.write(cells[p * c + ch]);
+            }
+        }
+    }
+}
+
+/// True when the band copies can run as 4 x 4 transposes: channels and cells in whole
+/// blocks of 4, and every plane holding the band's `n` cells.
+#[cfg(target_arch = "x86_64")]
+fn whole_blocks(c: usize, n: usize, plane_lens: impl Iterator<Item = usize>) -> bool {
+    c.is_multiple_of(4) && n.is_multiple_of(4) && plane_lens.into_iter().all(|len| len >= n)
 }
 
 impl Real for f64 {}
@@ -67,8 +86,8 @@ impl Real for f32 {
         use std::arch::x86_64::*;
         let c = planes.len();
         let n = cells.len() / c.max(1);
-        if !c.is_multiple_of(4) || !n.is_multiple_of(4) || planes.iter().any(|p| p.len() < n) {
-            return scalar_planes_to_cells(planes, cells);
+        if !whole_blocks(c, n, planes.iter().map(|p| p.len())) {
+            return tiled_planes_to_cells(planes, cells);
         }
         for t0 in (0..n).step_by(TILE) {
             let t1 = (t0 + TILE).min(n);
@@ -92,8 +111,8 @@ impl Real for f32 {
         use std::arch::x86_64::*;
         let c = planes.len();
         let n = cells.len() / c.max(1);
-        if !c.is_multiple_of(4) || !n.is_multiple_of(4) || planes.iter().any(|p| p.len() < n) {
-            return scalar_cells_to_planes(cells, planes);
+        if !whole_blocks(c, n, planes.iter().map(|p| p.len())) {
+            return tiled_cells_to_planes(cells, planes);
         }
         for t0 in (0..n).step_by(TILE) {
             let t1 = (t0 + TILE).min(n);
@@ -108,28 +127,6 @@ impl Real for f32 {
                     }
                 }
             }
-        }
-    }
-}
-
-/// The scalar [`Real::planes_to_cells`], for `f32` shapes the SSE path does not take.
-#[cfg(target_arch = "x86_64")]
-fn scalar_planes_to_cells(planes: &[&[f32]], cells: &mut [f32]) {
-    let c = planes.len();
-    for (ch, plane) in planes.iter().enumerate() {
-        for (p, &x) in plane.iter().enumerate().take(cells.len() / c) {
-            cells[p * c + ch] = x;
-        }
-    }
-}
-
-/// The scalar [`Real::cells_to_planes`], for `f32` shapes the SSE path does not take.
-#[cfg(target_arch = "x86_64")]
-fn scalar_cells_to_planes(cells: &[f32], planes: &mut [&mut [MaybeUninit<f32>]]) {
-    let c = planes.len();
-    for (ch, plane) in planes.iter_mut().enumerate() {
-        for (p, o) in plane.iter_mut().enumerate().take(cells.len() / c) {
-            o.write(cells[p * c + ch]);
         }
     }
 }
