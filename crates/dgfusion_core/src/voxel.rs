@@ -10,10 +10,18 @@
 //!   empty slots are zero.
 //!
 //! Instead of spconv's dense grid of cell -> voxel ids (332 MB for a nuScenes-sized
-//! grid, reset every call) a small open-addressing hash table is keyed by the linear
-//! cell index. Cell indices are computed in parallel, voxel ids are assigned in one
-//! sequential pass (that order defines the numbering), and the voxel buffer is filled
-//! in parallel; the output does not depend on the thread count.
+//! grid) a small open-addressing hash table is keyed by the cell. The passes:
+//! 1. cell keys of all points, in parallel and in vector lanes;
+//! 2. one sequential pass assigns voxel ids and member slots in input order (that
+//!    order defines the numbering), counting members in the hash slots;
+//! 3. the members are listed voxel by voxel (CSR);
+//! 4. the voxel buffer is filled in parallel, blocks assembled in cache and streamed
+//!    to memory with non-temporal stores.
+//!
+//! The output does not depend on the thread count. The working memory of passes 1-3
+//! (about 6 MB for a 300,000-point sweep) is kept between calls.
+
+use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
@@ -21,7 +29,7 @@ use crate::buffers::buffer;
 use crate::error::{Error, Result};
 use crate::threads;
 
-/// Linear cell index of a dropped point.
+/// Cell key of a dropped point (keys use at most 63 bits, so no cell has this key).
 const DROPPED: u64 = u64::MAX;
 
 /// A voxel grid over a point-cloud range (axes x, y, z).
@@ -32,6 +40,15 @@ pub struct VoxelGrid {
     /// Cells per axis as the exact integer-valued float spconv compares against.
     size_f: [f32; 3],
     size: [u64; 3],
+    /// Bit offset of each axis in a cell key (see [`VoxelGrid::key`]).
+    shift: [u32; 3],
+    /// Bits a cell key spans.
+    key_bits: u32,
+}
+
+/// Bits needed for the values `0..n`.
+fn bits_below(n: u64) -> u32 {
+    u64::BITS - n.saturating_sub(1).leading_zeros()
 }
 
 impl VoxelGrid {
@@ -55,10 +72,13 @@ impl VoxelGrid {
             }
             size[k] = size_f[k] as u64;
         }
-        if size[0].checked_mul(size[1]).and_then(|c| c.checked_mul(size[2])).is_none_or(|c| c == u64::MAX) {
-            return Err(Error::invalid("voxel_size", format!("grid of {size:?} cells has too many cells")));
+        let bits = size.map(bits_below);
+        let shift = [0, bits[0], bits[0] + bits[1]];
+        let key_bits = shift[2] + bits[2];
+        if key_bits > 63 {
+            return Err(Error::invalid("voxel_size", format!("grid of {size:?} cells has too many cells (2^{key_bits})")));
         }
-        Ok(VoxelGrid { voxel_size, min: [range[0], range[1], range[2]], size_f, size })
+        Ok(VoxelGrid { voxel_size, min: [range[0], range[1], range[2]], size_f, size, shift, key_bits })
     }
 
     /// Cells per axis `(nx, ny, nz)`.
@@ -73,27 +93,32 @@ impl VoxelGrid {
         inside.then_some(c)
     }
 
-    /// Cell of a point (garbage when outside) and whether it is inside, without branches
-    /// (a third of a LiDAR sweep can lie outside the range, in no predictable order).
-    #[inline]
+    /// Cell of a point (clamped into the grid when outside) and whether it is inside,
+    /// without branches (a third of a LiDAR sweep can lie outside the range, in no
+    /// predictable order).
+    #[inline(always)]
     fn cell_unchecked(&self, p: &[f32]) -> ([u32; 3], bool) {
         let mut c = [0u32; 3];
         let mut inside = true;
         for k in 0..3 {
             let v = (p[k] - self.min[k]) / self.voxel_size[k];
             // floor(v) in [0, n) <=> v in [0, n) for integer n; NaN fails both tests.
-            // For v >= 0 truncation is floor, which avoids a libm call (`as` saturates).
             inside &= (v >= 0.0) & (v < self.size_f[k]);
-            c[k] = v as u32;
+            // For v >= 0 truncation is floor. The clamp (NaN goes to 0) keeps the
+            // conversion in range, so it needs no saturation code and vectorises.
+            let clamped = v.max(0.0).min(self.size_f[k] - 1.0);
+            // SAFETY: `clamped` is an integer-valued or fractional float in [0, n - 1] with n < 2^30.
+            c[k] = unsafe { clamped.to_int_unchecked::<u32>() };
         }
         (c, inside)
     }
 
-    /// Linear cell index `(z * ny + y) * nx + x`, or [`DROPPED`].
-    #[inline]
+    /// Cell key `x | y << bx | z << (bx + by)` (`bx`, `by` the bits of `nx - 1`, `ny - 1`),
+    /// or [`DROPPED`]: unique per cell and split into the cell by shifts alone.
+    #[inline(always)]
     fn key(&self, p: &[f32]) -> u64 {
         let ([x, y, z], inside) = self.cell_unchecked(p);
-        let key = (z as u64 * self.size[1] + y as u64) * self.size[0] + x as u64;
+        let key = x as u64 | (y as u64) << self.shift[1] | (z as u64) << self.shift[2];
         if inside {
             key
         } else {
@@ -101,9 +126,11 @@ impl VoxelGrid {
         }
     }
 
-    /// Number of cells `nx * ny * nz` (checked to be < `u64::MAX` by [`VoxelGrid::new`]).
-    fn cells(&self) -> u64 {
-        self.size[0] * self.size[1] * self.size[2]
+    /// Cell `(z, y, x)` of a key made by [`VoxelGrid::key`].
+    #[inline]
+    fn cell_of_key(&self, key: u64) -> [i32; 3] {
+        let mask = |k: usize| (1u64 << (self.shift.get(k + 1).copied().unwrap_or(self.key_bits) - self.shift[k])) - 1;
+        [2, 1, 0].map(|k| ((key >> self.shift[k]) & mask(k)) as i32)
     }
 }
 
@@ -124,17 +151,23 @@ impl Voxels {
     }
 }
 
-/// A map from linear cell index to voxel id (open addressing, linear probing,
-/// load factor <= 1/2).
-trait CellMap {
-    fn with_capacity(capacity: usize) -> Self;
-    /// Prefetches the slot where `key` starts probing.
+/// A map from cell key to voxel id and member count (open addressing, load factor
+/// <= 1/2), built in a reused table. The count lives in the key's slot, so counting a
+/// point touches only the cache line the lookup fetched.
+trait CellMap<'a>: Sized {
+    /// A map for up to `capacity` voxels of up to `max_count` members, in `table` (reset here).
+    fn new(table: &'a mut Vec<u64>, capacity: usize, max_count: usize) -> Self;
+    /// Prefetches the slots where `key` starts probing.
     fn prefetch(&self, key: u64);
-    /// The voxel of `key`, or a new one from `next()` when the key is absent
-    /// (`None` from `next` leaves the key absent).
-    fn get_or_insert(&mut self, key: u64, next: impl FnOnce() -> Option<u32>) -> Option<u32>;
+    /// Counts a point of `key`. An absent key opens voxel `next` when `open`. Returns
+    /// the point's `voxel << 32 | member slot`, or [`DROPPED`] when the key is absent and
+    /// not opened or its voxel is full; and whether a voxel opened.
+    fn add(&mut self, key: u64, next: u32, open: bool) -> (u64, bool);
+    /// `(key, id, count)` of every voxel.
+    fn for_each(&self, f: impl FnMut(u64, u32, u32));
 }
 
+/// Table slots (a power of two) for `capacity` keys and the shift that maps a hash to a slot.
 fn slots_for(capacity: usize) -> (usize, u32) {
     let slots = (2 * capacity).next_power_of_two().max(16);
     (slots, 64 - slots.trailing_zeros())
@@ -156,19 +189,47 @@ fn prefetch_read<T>(p: *const T) {
     let _ = p;
 }
 
-/// Grids of fewer than 2^32 - 1 cells: key and voxel id share one `u64` slot, so
-/// a lookup touches one cache line.
-struct PackedMap {
-    slots: Vec<u64>,
-    shift: u32,
-}
-
 const EMPTY: u64 = u64::MAX;
 
-impl CellMap for PackedMap {
-    fn with_capacity(capacity: usize) -> Self {
+/// Bits of a voxel id below `capacity` that keep the all-ones id free (so no slot is [`EMPTY`]).
+fn id_bits(capacity: usize) -> u32 {
+    bits_below(capacity as u64 + 1)
+}
+
+fn reset(table: &mut Vec<u64>, len: usize) -> &mut [u64] {
+    table.clear();
+    table.resize(len, EMPTY);
+    table
+}
+
+/// Key, id and count in one `u64`, `key << (id_bits + count_bits) | id << count_bits | count`,
+/// with linear probing.
+struct PackedMap<'a> {
+    slots: &'a mut [u64],
+    shift: u32,
+    count_bits: u32,
+    key_shift: u32,
+    max_count: u64,
+}
+
+impl PackedMap<'_> {
+    /// Whether keys of `key_bits`, `capacity` ids and counts up to `max_count` fit a `u64`.
+    fn fits(key_bits: u32, capacity: usize, max_count: usize) -> bool {
+        key_bits + id_bits(capacity) + bits_below(max_count as u64 + 1) <= 64
+    }
+
+    #[inline]
+    fn unpack(&self, s: u64) -> (u32, u32) {
+        let low = |bits: u32, v: u64| (v & ((1 << bits) - 1)) as u32;
+        (low(self.key_shift - self.count_bits, s >> self.count_bits), low(self.count_bits, s))
+    }
+}
+
+impl<'a> CellMap<'a> for PackedMap<'a> {
+    fn new(table: &'a mut Vec<u64>, capacity: usize, max_count: usize) -> Self {
         let (n, shift) = slots_for(capacity);
-        PackedMap { slots: vec![EMPTY; n], shift }
+        let count_bits = bits_below(max_count as u64 + 1);
+        PackedMap { slots: reset(table, n), shift, count_bits, key_shift: count_bits + id_bits(capacity), max_count: max_count as u64 }
     }
 
     #[inline]
@@ -176,116 +237,165 @@ impl CellMap for PackedMap {
         prefetch_read(self.slots.as_ptr().wrapping_add(home(key, self.shift)));
     }
 
-    #[inline]
-    fn get_or_insert(&mut self, key: u64, next: impl FnOnce() -> Option<u32>) -> Option<u32> {
+    #[inline(always)]
+    fn add(&mut self, key: u64, next: u32, open: bool) -> (u64, bool) {
         let mask = self.slots.len() - 1;
         let mut i = home(key, self.shift);
-        loop {
-            let s = self.slots[i];
-            if s == EMPTY {
-                let v = next()?;
-                self.slots[i] = (key << 32) | v as u64;
-                return Some(v);
-            }
-            if s >> 32 == key {
-                return Some(s as u32);
-            }
+        while self.slots[i] != EMPTY && self.slots[i] >> self.key_shift != key {
             i = (i + 1) & mask;
+        }
+        let s = self.slots[i];
+        let new = s == EMPTY;
+        let (id, count) = if new { (next, 0) } else { self.unpack(s) };
+        let kept = (!new | open) & ((count as u64) < self.max_count);
+        let filled = key << self.key_shift | (id as u64) << self.count_bits | (count as u64 + kept as u64);
+        // Selects, not branches: whether a key is new is a coin flip in a LiDAR sweep.
+        self.slots[i] = if new & !open { EMPTY } else { filled };
+        let placed = (id as u64) << 32 | count as u64;
+        (if kept { placed } else { DROPPED }, new & open)
+    }
+
+    fn for_each(&self, mut f: impl FnMut(u64, u32, u32)) {
+        for &s in self.slots.iter().filter(|&&s| s != EMPTY) {
+            let (id, count) = self.unpack(s);
+            f(s >> self.key_shift, id, count);
         }
     }
 }
 
-/// Any grid: 64-bit keys beside 32-bit voxel ids.
-struct WideMap {
-    keys: Vec<u64>,
-    values: Vec<u32>,
+/// Any widths: a slot pair `[key, id << 32 | count]` per entry, linear probing.
+struct WideMap<'a> {
+    slots: &'a mut [u64],
     shift: u32,
+    max_count: u64,
 }
 
-impl CellMap for WideMap {
-    fn with_capacity(capacity: usize) -> Self {
+impl<'a> CellMap<'a> for WideMap<'a> {
+    fn new(table: &'a mut Vec<u64>, capacity: usize, max_count: usize) -> Self {
         let (n, shift) = slots_for(capacity);
-        WideMap { keys: vec![DROPPED; n], values: vec![0; n], shift }
+        WideMap { slots: reset(table, 2 * n), shift, max_count: max_count as u64 }
     }
 
     #[inline]
     fn prefetch(&self, key: u64) {
-        prefetch_read(self.keys.as_ptr().wrapping_add(home(key, self.shift)));
+        prefetch_read(self.slots.as_ptr().wrapping_add(2 * home(key, self.shift)));
     }
 
-    #[inline]
-    fn get_or_insert(&mut self, key: u64, next: impl FnOnce() -> Option<u32>) -> Option<u32> {
-        let mask = self.keys.len() - 1;
+    fn add(&mut self, key: u64, next: u32, open: bool) -> (u64, bool) {
+        let mask = self.slots.len() / 2 - 1;
         let mut i = home(key, self.shift);
-        loop {
-            let k = self.keys[i];
-            if k == key {
-                return Some(self.values[i]);
-            }
-            if k == DROPPED {
-                let v = next()?;
-                self.keys[i] = key;
-                self.values[i] = v;
-                return Some(v);
-            }
+        while self.slots[2 * i] != key && self.slots[2 * i] != EMPTY {
             i = (i + 1) & mask;
+        }
+        let opened = self.slots[2 * i] == EMPTY;
+        if opened {
+            if !open {
+                return (DROPPED, false);
+            }
+            self.slots[2 * i..2 * i + 2].copy_from_slice(&[key, (next as u64) << 32]);
+        }
+        let v = &mut self.slots[2 * i + 1];
+        if *v & 0xFFFF_FFFF >= self.max_count {
+            return (DROPPED, opened);
+        }
+        *v += 1;
+        (*v - 1, opened)
+    }
+
+    fn for_each(&self, mut f: impl FnMut(u64, u32, u32)) {
+        for pair in self.slots.chunks_exact(2).filter(|p| p[0] != EMPTY) {
+            f(pair[0], (pair[1] >> 32) as u32, pair[1] as u32);
         }
     }
 }
 
-/// Per voxel, in order of first point, a record `[count, point index x max_points]`
-/// (count and slots share cache lines; slot 0 is the voxel's first point).
-struct Assignment {
-    num_voxels: usize,
-    records: Vec<u32>,
+/// Working memory of [`voxelize`], kept between calls: its pages stay mapped, so a
+/// call neither faults them in again nor zeroes them.
+#[derive(Default)]
+struct Scratch {
+    /// Per point: its cell key, then (after [`assign`]) `voxel << 32 | member slot`,
+    /// [`DROPPED`] for points no voxel keeps.
+    keys: Vec<u64>,
+    /// Hash table of the cell map.
+    table: Vec<u64>,
+    /// Per voxel, in order of first point: its cell key and where its members start
+    /// in `members` (one more entry: the end).
+    voxel_keys: Vec<u64>,
+    offsets: Vec<u32>,
+    /// Point indices of all voxels, voxel after voxel, each in input order.
+    members: Vec<u32>,
 }
 
-/// Voxels per parallel job of the fill, and how many voxels ahead their point rows are prefetched.
-const FILL_CHUNK: usize = 2048;
-const FILL_PREFETCH: usize = 8;
+/// One cached [`Scratch`]; concurrent calls beyond the first use fresh ones.
+static SCRATCH: std::sync::Mutex<Option<Scratch>> = std::sync::Mutex::new(None);
+
+fn take_scratch() -> Scratch {
+    SCRATCH.lock().map(|mut s| s.take()).unwrap_or_default().unwrap_or_default()
+}
+
+fn return_scratch(scratch: Scratch) {
+    if let Ok(mut s) = SCRATCH.lock() {
+        *s = Some(scratch);
+    }
+}
+
+/// Sets `v` to `len` values, keeping old ones (callers overwrite what they read) and the
+/// capacity, so a reused vector is not written again.
+fn set_len<T: Copy + Default>(v: &mut Vec<T>, len: usize, argument: &'static str) -> Result<()> {
+    v.try_reserve(len.saturating_sub(v.len())).map_err(|_| Error::invalid(argument, "the working memory does not fit in memory"))?;
+    v.resize(len, T::default());
+    Ok(())
+}
 
 /// How far ahead of the current point the hash slot is prefetched.
 const PREFETCH_DISTANCE: usize = 16;
 
-/// The sequential pass: input order defines voxel ids and slot order.
-fn assign<M: CellMap>(keys: &[u64], max_points: usize, max_voxels: usize) -> Result<Assignment> {
-    let stride = 1 + max_points;
-    let mut map = M::with_capacity(max_voxels);
+/// The sequential pass: input order defines voxel ids and member order. Turns each
+/// key of `s.keys` into the point's `voxel << 32 | slot` (or [`DROPPED`]) and fills
+/// `voxel_keys` and `offsets`; returns the number of voxels.
+fn assign<'a, M: CellMap<'a>>(s: &'a mut Scratch, slots: usize, max_voxels: usize) -> Result<usize> {
+    let Scratch { keys, table, voxel_keys, offsets, .. } = s;
+    let mut map = M::new(table, max_voxels, slots);
     let mut num_voxels = 0usize;
-    // Room for every voxel that may open, so the loop never reallocates.
-    let room = max_voxels.checked_mul(stride).ok_or_else(|| Error::invalid("max_points_per_voxel", "too large"))?;
-    let mut records: Vec<u32> = buffer(room, "max_points_per_voxel")?;
-    let (mut last_key, mut last_voxel) = (DROPPED, 0usize);
-    for (i, &key) in keys.iter().enumerate() {
+    for i in 0..keys.len() {
         if let Some(&ahead) = keys.get(i + PREFETCH_DISTANCE) {
             if ahead != DROPPED {
                 map.prefetch(ahead);
             }
         }
-        if key == DROPPED {
-            continue;
-        }
-        let voxel = if key == last_key {
-            last_voxel
-        } else {
-            let found = map.get_or_insert(key, || (num_voxels < max_voxels).then_some(num_voxels as u32));
-            let Some(v) = found else { continue };
-            let v = v as usize;
-            if v == num_voxels {
-                num_voxels += 1;
-                records.resize(records.len() + stride, 0);
-            }
-            (last_key, last_voxel) = (key, v);
-            v
-        };
-        let record = &mut records[voxel * stride..(voxel + 1) * stride];
-        let c = record[0] as usize;
-        if c < max_points {
-            record[1 + c] = i as u32;
-            record[0] += 1;
+        let key = keys[i];
+        if key != DROPPED {
+            let (placed, opened) = map.add(key, num_voxels as u32, num_voxels < max_voxels);
+            keys[i] = placed;
+            num_voxels += opened as usize;
         }
     }
-    Ok(Assignment { num_voxels, records })
+    set_len(voxel_keys, num_voxels, "max_voxels")?;
+    set_len(offsets, num_voxels + 1, "max_voxels")?;
+    map.for_each(|key, id, count| {
+        voxel_keys[id as usize] = key;
+        offsets[id as usize + 1] = count;
+    });
+    let mut total = 0;
+    for o in offsets.iter_mut() {
+        total += *o;
+        *o = total;
+    }
+    Ok(num_voxels)
+}
+
+/// Lists each voxel's points (in input order) from the slots [`assign`] gave them.
+/// Both the offsets and the members fit in L2 for a LiDAR sweep, unlike a dense
+/// `(max_voxels, max_points)` table.
+fn gather_members(s: &mut Scratch) -> Result<()> {
+    let total = *s.offsets.last().unwrap_or(&0) as usize;
+    set_len(&mut s.members, total, "points")?;
+    for (i, &d) in s.keys.iter().enumerate() {
+        if d != DROPPED {
+            s.members[(s.offsets[(d >> 32) as usize] + d as u32) as usize] = i as u32;
+        }
+    }
+    Ok(())
 }
 
 fn check_points(points: &[f32], num_features: usize) -> Result<usize> {
@@ -302,37 +412,170 @@ fn check_points(points: &[f32], num_features: usize) -> Result<usize> {
     Ok(n)
 }
 
-/// Linear cell index of every point (parallel; [`DROPPED`] for dropped points).
-fn cell_keys(points: &[f32], num_features: usize, grid: &VoxelGrid) -> Result<Vec<u64>> {
-    let n = points.len() / num_features;
-    let mut keys: Vec<u64> = buffer(n, "points")?;
-    keys.resize(n, 0);
+/// Calls `$f::<F>` with the column count as a constant for the common widths (so row
+/// loops unroll and vectorise), or `$f::<0>` (the width read at run time).
+macro_rules! by_width {
+    ($f:ident, $num_features:expr, $($arg:expr),*) => {
+        match $num_features {
+            3 => $f::<3>($($arg),*),
+            4 => $f::<4>($($arg),*),
+            5 => $f::<5>($($arg),*),
+            _ => $f::<0>($($arg),*),
+        }
+    };
+}
+
+/// The column count: `F`, or `f` when `F == 0`.
+#[inline(always)]
+fn width<const F: usize>(f: usize) -> usize {
+    if F == 0 {
+        f
+    } else {
+        F
+    }
+}
+
+/// Points per block of the key kernel: the divisions of a block run in vector lanes.
+const KEY_LANES: usize = 16;
+
+/// Cell keys of the rows of `points`, axis by axis over blocks of [`KEY_LANES`] points.
+#[inline(always)]
+fn keys_of_rows<const F: usize>(keys: &mut [u64], points: &[f32], num_features: usize, grid: &VoxelGrid) {
+    let f = width::<F>(num_features);
+    let mut kb = keys.chunks_exact_mut(KEY_LANES);
+    let mut pb = points.chunks_exact(KEY_LANES * f);
+    for (k, p) in (&mut kb).zip(&mut pb) {
+        let mut inside = [true; KEY_LANES];
+        let mut key = [0u64; KEY_LANES];
+        for axis in 0..3 {
+            let mut v = [0f32; KEY_LANES];
+            for j in 0..KEY_LANES {
+                v[j] = (p[j * f + axis] - grid.min[axis]) / grid.voxel_size[axis];
+            }
+            for j in 0..KEY_LANES {
+                inside[j] &= (v[j] >= 0.0) & (v[j] < grid.size_f[axis]);
+                let clamped = v[j].max(0.0).min(grid.size_f[axis] - 1.0);
+                // SAFETY: as in `cell_unchecked`.
+                key[j] |= (unsafe { clamped.to_int_unchecked::<u32>() } as u64) << grid.shift[axis];
+            }
+        }
+        for j in 0..KEY_LANES {
+            k[j] = if inside[j] { key[j] } else { DROPPED };
+        }
+    }
+    for (key, row) in kb.into_remainder().iter_mut().zip(pb.remainder().chunks_exact(f)) {
+        *key = grid.key(row);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn keys_of_rows_avx512<const F: usize>(keys: &mut [u64], points: &[f32], num_features: usize, grid: &VoxelGrid) {
+    keys_of_rows::<F>(keys, points, num_features, grid)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn keys_of_rows_avx2<const F: usize>(keys: &mut [u64], points: &[f32], num_features: usize, grid: &VoxelGrid) {
+    keys_of_rows::<F>(keys, points, num_features, grid)
+}
+
+/// Cell key of every row of `points` ([`DROPPED`] for dropped points), in the widest
+/// vector lanes the CPU has.
+fn keys_into<const F: usize>(keys: &mut [u64], points: &[f32], num_features: usize, grid: &VoxelGrid) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature was detected at run time.
+            return unsafe { keys_of_rows_avx512::<F>(keys, points, num_features, grid) };
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the feature was detected at run time.
+            return unsafe { keys_of_rows_avx2::<F>(keys, points, num_features, grid) };
+        }
+    }
+    keys_of_rows::<F>(keys, points, num_features, grid)
+}
+
+/// Cell key of every point (parallel; [`DROPPED`] for dropped points).
+fn cell_keys(keys: &mut [u64], points: &[f32], num_features: usize, grid: &VoxelGrid) {
     keys.par_chunks_mut(4096).zip(points.par_chunks(4096 * num_features)).for_each(|(k, p)| {
-        // Blocks of 8 points, axis by axis, so the divisions vectorise.
-        let mut kb = k.chunks_exact_mut(8);
-        let mut pb = p.chunks_exact(8 * num_features);
-        for (kk, pp) in (&mut kb).zip(&mut pb) {
-            let mut inside = [true; 8];
-            let mut key = [0u64; 8];
-            for axis in (0..3).rev() {
-                let mut v = [0f32; 8];
-                for j in 0..8 {
-                    v[j] = (pp[j * num_features + axis] - grid.min[axis]) / grid.voxel_size[axis];
-                }
-                for j in 0..8 {
-                    inside[j] &= (v[j] >= 0.0) & (v[j] < grid.size_f[axis]);
-                    key[j] = key[j] * grid.size[axis] + v[j] as u32 as u64;
-                }
-            }
-            for j in 0..8 {
-                kk[j] = if inside[j] { key[j] } else { DROPPED };
-            }
-        }
-        for (key, row) in kb.into_remainder().iter_mut().zip(pb.remainder().chunks_exact(num_features)) {
-            *key = grid.key(row);
-        }
+        by_width!(keys_into, num_features, k, p, num_features, grid);
     });
-    Ok(keys)
+}
+
+/// Voxels per parallel job of the fill, and voxels assembled at once (a block stays in
+/// L1 while its rows are copied in).
+const FILL_CHUNK: usize = 2048;
+const BLOCK_VOXELS: usize = 32;
+
+/// Copies `src` to `dst` with non-temporal stores where `dst` is 16-byte aligned: the
+/// output is written once and read much later, so fetching its lines first (as
+/// ordinary stores do) would double the memory traffic of the fill.
+fn stream_copy(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_loadu_ps, _mm_stream_ps};
+        let head = dst.as_ptr().align_offset(16).min(dst.len());
+        let (a, rest) = dst.split_at_mut(head);
+        for (d, &x) in a.iter_mut().zip(src) {
+            d.write(x);
+        }
+        let mut d4 = rest.chunks_exact_mut(4);
+        let mut s4 = src[head..].chunks_exact(4);
+        for (d, x) in (&mut d4).zip(&mut s4) {
+            // SAFETY: `d` is 4 floats at a 16-byte aligned address; SSE2 is part of x86_64.
+            unsafe { _mm_stream_ps(d.as_mut_ptr() as *mut f32, _mm_loadu_ps(x.as_ptr())) };
+        }
+        for (d, &x) in d4.into_remainder().iter_mut().zip(s4.remainder()) {
+            d.write(x);
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    for (d, &x) in dst.iter_mut().zip(src) {
+        d.write(x);
+    }
+}
+
+/// Orders the non-temporal stores of [`stream_copy`] before later reads of the output.
+fn stream_fence() {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE is part of x86_64.
+    unsafe {
+        std::arch::x86_64::_mm_sfence()
+    };
+}
+
+/// Writes voxels `v0..v0 + cells.len() / 3` into `dst` (`stride` values each: the
+/// member rows, then zeros) and their cells.
+#[allow(clippy::too_many_arguments)]
+fn fill_chunk<const F: usize>(
+    dst: &mut [MaybeUninit<f32>],
+    cells: &mut [i32],
+    v0: usize,
+    s: &Scratch,
+    points: &[f32],
+    num_features: usize,
+    grid: &VoxelGrid,
+) {
+    let f = width::<F>(num_features);
+    let stride = dst.len() / (cells.len() / 3);
+    let members = |v: usize| &s.members[s.offsets[v] as usize..s.offsets[v + 1] as usize];
+    let mut block = vec![0f32; stride * BLOCK_VOXELS];
+    for (b, out) in dst.chunks_mut(stride * BLOCK_VOXELS).enumerate() {
+        let block = &mut block[..out.len()];
+        block.fill(0.0);
+        for (j, voxel) in block.chunks_exact_mut(stride).enumerate() {
+            for (o, &i) in voxel.chunks_exact_mut(f).zip(members(v0 + b * BLOCK_VOXELS + j)) {
+                o.copy_from_slice(&points[i as usize * f..][..f]);
+            }
+        }
+        stream_copy(out, block);
+    }
+    stream_fence();
+    for (j, cell) in cells.chunks_exact_mut(3).enumerate() {
+        cell.copy_from_slice(&grid.cell_of_key(s.voxel_keys[v0 + j]));
+    }
 }
 
 /// Hard voxelisation of `points` (row-major `(N, num_features)`, x y z first).
@@ -346,66 +589,45 @@ pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_point
     // Never more voxels than points, nor more points in a voxel than points.
     let max_voxels = max_voxels.min(n);
     let slots = max_points.min(n.max(1));
-    threads::install(|| {
-        let keys = cell_keys(points, num_features, grid)?;
-        let Assignment { num_voxels: m, records } = if grid.cells() < EMPTY >> 32 {
-            assign::<PackedMap>(&keys, slots, max_voxels)?
-        } else {
-            assign::<WideMap>(&keys, slots, max_voxels)?
-        };
-        // Parallel fill: each voxel writes its points, zeros and cell (every value
-        // written once; no separate zeroing pass).
-        let too_large = || Error::invalid("max_points_per_voxel", "the voxel buffer does not fit in memory");
-        let stride = max_points.checked_mul(num_features).ok_or_else(too_large)?;
+    let too_large = || Error::invalid("max_points_per_voxel", "the voxel buffer does not fit in memory");
+    let stride = max_points.checked_mul(num_features).ok_or_else(too_large)?;
+    let wide = !PackedMap::fits(grid.key_bits, max_voxels, slots);
+    let mut s = take_scratch();
+    let out = threads::install(|| {
+        set_len(&mut s.keys, n, "points")?;
+        cell_keys(&mut s.keys, points, num_features, grid);
+        let m = if wide { assign::<WideMap>(&mut s, slots, max_voxels)? } else { assign::<PackedMap>(&mut s, slots, max_voxels)? };
+        gather_members(&mut s)?;
+        // Parallel fill: every value written once, no separate zeroing pass.
         let mut voxels: Vec<f32> = buffer(m.checked_mul(stride).ok_or_else(too_large)?, "max_points_per_voxel")?;
         let mut coords = vec![0i32; m * 3];
-        let record_len = 1 + slots;
+        let s = &s;
         voxels.spare_capacity_mut()[..m * stride]
             .par_chunks_mut(stride * FILL_CHUNK)
             .zip(coords.par_chunks_mut(3 * FILL_CHUNK))
-            .zip(records.par_chunks(record_len * FILL_CHUNK))
-            .for_each(|((dst, cells), records)| {
-                let voxels = dst.chunks_mut(stride).zip(cells.chunks_exact_mut(3)).zip(records.chunks_exact(record_len));
-                for (v, ((dst, cell), record)) in voxels.enumerate() {
-                    // The rows of a voxel lie anywhere in `points` (one per sweep): fetch ahead.
-                    if let Some(ahead) = records.get((v + FILL_PREFETCH) * record_len..(v + FILL_PREFETCH + 1) * record_len) {
-                        for &i in &ahead[1..1 + ahead[0] as usize] {
-                            prefetch_read(points.as_ptr().wrapping_add(i as usize * num_features));
-                        }
-                    }
-                    let c = record[0] as usize;
-                    let (filled, empty) = dst.split_at_mut(c * num_features);
-                    for (out, &i) in filled.chunks_exact_mut(num_features).zip(&record[1..]) {
-                        let row = &points[i as usize * num_features..(i as usize + 1) * num_features];
-                        for (o, &x) in out.iter_mut().zip(row) {
-                            o.write(x);
-                        }
-                    }
-                    for o in empty {
-                        o.write(0.0);
-                    }
-                    let first = record[1] as usize;
-                    let ([x, y, z], _) = grid.cell_unchecked(&points[first * num_features..(first + 1) * num_features]);
-                    cell.copy_from_slice(&[z as i32, y as i32, x as i32]);
-                }
-            });
+            .enumerate()
+            .for_each(|(c, (dst, cells))| by_width!(fill_chunk, num_features, dst, cells, c * FILL_CHUNK, s, points, num_features, grid));
         // SAFETY: the loop above wrote all m * stride values.
         unsafe { voxels.set_len(m * stride) };
-        let num_points = records.chunks_exact(1 + slots).map(|r| r[0] as i32).collect();
+        let num_points = s.offsets.windows(2).map(|w| (w[1] - w[0]) as i32).collect();
         Ok(Voxels { voxels, coords, num_points })
-    })
+    });
+    return_scratch(s);
+    out
 }
 
 /// Cell `(z, y, x)` of every point, row-major `(N, 3)`, `-1` rows for dropped points.
 pub fn dynamic_voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid) -> Result<Vec<i32>> {
     let n = check_points(points, num_features)?;
+    let mut keys = vec![0u64; n];
     let mut out = vec![-1i32; n * 3];
     threads::install(|| {
-        out.par_chunks_mut(3 * 4096).zip(points.par_chunks(4096 * num_features)).for_each(|(o, p)| {
-            for (dst, row) in o.chunks_exact_mut(3).zip(p.chunks_exact(num_features)) {
-                let ([x, y, z], inside) = grid.cell_unchecked(row);
-                let keep = -(inside as i32); // all ones when inside
-                dst.copy_from_slice(&[(z as i32 & keep) | !keep, (y as i32 & keep) | !keep, (x as i32 & keep) | !keep]);
+        cell_keys(&mut keys, points, num_features, grid);
+        out.par_chunks_mut(3 * 4096).zip(keys.par_chunks(4096)).for_each(|(o, k)| {
+            for (dst, &key) in o.chunks_exact_mut(3).zip(k) {
+                if key != DROPPED {
+                    dst.copy_from_slice(&grid.cell_of_key(key));
+                }
             }
         })
     });
@@ -509,15 +731,93 @@ mod tests {
         assert_eq!(voxelize(&[], 4, &grid, 5, 5).unwrap().num_voxels(), 0);
     }
 
+    #[test]
+    fn grid_limits() {
+        // 2^21 + 1 cells per axis need 22 key bits each: 66 > 63.
+        let n = (1u32 << 21) as f32 + 1.0;
+        assert!(VoxelGrid::new([1.0; 3], [0.0, 0.0, 0.0, n, n, n]).is_err());
+        assert!(VoxelGrid::new([1.0; 3], [0.0, 0.0, 0.0, n, n, 1.0]).is_ok());
+        assert_eq!(bits_below(1), 0);
+        assert_eq!(bits_below(2), 1);
+        assert_eq!(bits_below(1024), 10);
+        assert_eq!(bits_below(1025), 11);
+    }
+
+    /// Deterministic uniform floats in `[lo, hi)` (a 64-bit LCG).
+    fn uniform(n: usize, lo: f32, hi: f32, seed: u64) -> Vec<f32> {
+        let mut x = seed;
+        (0..n)
+            .map(|_| {
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                lo + (hi - lo) * ((x >> 40) as f32 / (1u64 << 24) as f32)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn many_voxels_over_several_fill_jobs() {
+        // ~20k voxels: more than FILL_CHUNK, so the fill splits into jobs and blocks.
+        let (vs, f) = ([0.02, 0.02, 0.02], 4);
+        let mut pts = uniform(16_000 * f, -2.2, 2.2, 7);
+        pts.extend_from_within(..6_000 * f); // second members for some voxels
+        for threads_n in [1, 2] {
+            threads::set_num_threads(threads_n).unwrap();
+            let grid = VoxelGrid::new(vs, R).unwrap();
+            for (max_points, max_voxels) in [(2, 100_000), (1, 5_000), (3, 9_000)] {
+                let got = voxelize(&pts, f, &grid, max_points, max_voxels).unwrap();
+                assert_eq!(got, reference(&pts, f, vs, R, max_points, max_voxels));
+            }
+        }
+    }
+
+    #[test]
+    fn stream_copy_any_alignment() {
+        let src: Vec<f32> = (0..40).map(|i| i as f32 + 0.5).collect();
+        for offset in 0..4 {
+            for len in 0..src.len() {
+                let mut dst = [MaybeUninit::new(-1.0f32); 48];
+                stream_copy(&mut dst[offset..offset + len], &src[..len]);
+                stream_fence();
+                let got: Vec<f32> = dst.iter().map(|d| unsafe { d.assume_init() }).collect();
+                assert_eq!(&got[offset..offset + len], &src[..len]);
+                assert!(got[..offset].iter().chain(&got[offset + len..]).all(|&x| x == -1.0));
+            }
+        }
+    }
+
     proptest! {
+        #[test]
+        fn keys_split_into_their_cells(nx in 1u32..5000, ny in 1u32..5000, nz in 1u32..64, t in (0.0f32..1.0, 0.0f32..1.0, 0.0f32..1.0)) {
+            let grid = VoxelGrid::new([1.0; 3], [0.0, 0.0, 0.0, nx as f32, ny as f32, nz as f32]).unwrap();
+            let cell = [(t.0 * nx as f32) as u32 % nx, (t.1 * ny as f32) as u32 % ny, (t.2 * nz as f32) as u32 % nz];
+            let key = grid.key(&[cell[0] as f32 + 0.5, cell[1] as f32 + 0.5, cell[2] as f32 + 0.5]);
+            prop_assert!(key < 1 << 63);
+            prop_assert_eq!(grid.cell_of_key(key), [cell[2] as i32, cell[1] as i32, cell[0] as i32]);
+        }
+
+        #[test]
+        fn wide_keys_match_reference(
+            pts in prop::collection::vec(-2.5f32..2.5, 30..300),
+            max_points in 1usize..4,
+            max_voxels in 8usize..40,
+        ) {
+            // 2^20 cells per axis: keys of 60 bits, too wide to share a slot with id and count.
+            let vs = [4.0 / (1 << 20) as f32; 3];
+            let r = [-2.0, -2.0, -2.0, 2.0, 2.0, 2.0];
+            let pts: Vec<f32> = pts[..pts.len() / 3 * 3].repeat(2);
+            let grid = VoxelGrid::new(vs, r).unwrap();
+            prop_assert!(!PackedMap::fits(grid.key_bits, max_voxels.min(pts.len() / 3), max_points.min(pts.len() / 3)));
+            prop_assert_eq!(voxelize(&pts, 3, &grid, max_points, max_voxels).unwrap(), reference(&pts, 3, vs, r, max_points, max_voxels));
+        }
+
         #[test]
         fn matches_reference(
             pts in prop::collection::vec(-2.5f32..2.5, 0..600),
+            f in 3usize..7,
             max_points in 1usize..4,
             max_voxels in 0usize..40,
             threads_n in 1usize..4,
         ) {
-            let f = 3;
             let pts = &pts[..pts.len() / f * f];
             let grid = VoxelGrid::new(VS, R).unwrap();
             threads::set_num_threads(threads_n).unwrap();
