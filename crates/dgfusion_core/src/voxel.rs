@@ -353,6 +353,7 @@ const PREFETCH_DISTANCE: usize = 16;
 /// The sequential pass: input order defines voxel ids and member order. Turns each
 /// key of `s.keys` into the point's `voxel << 32 | slot` (or [`DROPPED`]) and fills
 /// `voxel_keys` and `offsets`; returns the number of voxels.
+#[inline(always)]
 fn assign<'a, M: CellMap<'a>>(s: &'a mut Scratch, slots: usize, max_voxels: usize) -> Result<usize> {
     let Scratch { keys, table, voxel_keys, offsets, .. } = s;
     let mut map = M::new(table, max_voxels, slots);
@@ -382,6 +383,23 @@ fn assign<'a, M: CellMap<'a>>(s: &'a mut Scratch, slots: usize, max_voxels: usiz
         *o = total;
     }
     Ok(num_voxels)
+}
+
+/// [`assign`] with a [`PackedMap`], compiled for BMI2 where the CPU has it: its shifts
+/// by the run-time field widths then take one instruction instead of three.
+fn assign_packed(s: &mut Scratch, slots: usize, max_voxels: usize) -> Result<usize> {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("bmi2") {
+        // SAFETY: the feature was detected at run time.
+        return unsafe { assign_packed_bmi2(s, slots, max_voxels) };
+    }
+    assign::<PackedMap>(s, slots, max_voxels)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "bmi2")]
+unsafe fn assign_packed_bmi2(s: &mut Scratch, slots: usize, max_voxels: usize) -> Result<usize> {
+    assign::<PackedMap>(s, slots, max_voxels)
 }
 
 /// Lists each voxel's points (in input order) from the slots [`assign`] gave them.
@@ -560,14 +578,16 @@ fn fill_chunk<const F: usize>(
 ) {
     let f = width::<F>(num_features);
     let stride = dst.len() / (cells.len() / 3);
-    let members = |v: usize| &s.members[s.offsets[v] as usize..s.offsets[v + 1] as usize];
     let mut block = vec![0f32; stride * BLOCK_VOXELS];
     for (b, out) in dst.chunks_mut(stride * BLOCK_VOXELS).enumerate() {
         let block = &mut block[..out.len()];
         block.fill(0.0);
-        for (j, voxel) in block.chunks_exact_mut(stride).enumerate() {
-            for (o, &i) in voxel.chunks_exact_mut(f).zip(members(v0 + b * BLOCK_VOXELS + j)) {
-                o.copy_from_slice(&points[i as usize * f..][..f]);
+        let first = v0 + b * BLOCK_VOXELS;
+        for (j, ends) in s.offsets[first..=first + out.len() / stride].windows(2).enumerate() {
+            let at = j * stride;
+            for (k, &i) in s.members[ends[0] as usize..ends[1] as usize].iter().enumerate() {
+                let i = i as usize * f;
+                block[at + k * f..at + (k + 1) * f].copy_from_slice(&points[i..i + f]);
             }
         }
         stream_copy(out, block);
@@ -596,7 +616,7 @@ pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_point
     let out = threads::install(|| {
         set_len(&mut s.keys, n, "points")?;
         cell_keys(&mut s.keys, points, num_features, grid);
-        let m = if wide { assign::<WideMap>(&mut s, slots, max_voxels)? } else { assign::<PackedMap>(&mut s, slots, max_voxels)? };
+        let m = if wide { assign::<WideMap>(&mut s, slots, max_voxels)? } else { assign_packed(&mut s, slots, max_voxels)? };
         gather_members(&mut s)?;
         // Parallel fill: every value written once, no separate zeroing pass.
         let mut voxels: Vec<f32> = buffer(m.checked_mul(stride).ok_or_else(too_large)?, "max_points_per_voxel")?;
