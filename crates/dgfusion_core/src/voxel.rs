@@ -24,6 +24,18 @@
 use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
+#[doc(hidden)]
+pub static KNOB: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+#[doc(hidden)]
+pub static PHASES: [std::sync::atomic::AtomicU64; 5] = [const { std::sync::atomic::AtomicU64::new(0) }; 5];
+#[inline(always)]
+#[allow(dead_code)]
+fn knob() -> usize {
+    KNOB.load(std::sync::atomic::Ordering::Relaxed)
+}
+fn phase(k: usize, t: std::time::Instant) {
+    PHASES[k].store(t.elapsed().as_nanos() as u64, std::sync::atomic::Ordering::Relaxed);
+}
 
 use crate::buffers::buffer;
 use crate::error::{Error, Result};
@@ -160,11 +172,28 @@ trait CellMap<'a>: Sized {
     /// Prefetches the slots where `key` starts probing.
     fn prefetch(&self, key: u64);
     /// Counts a point of `key`. An absent key opens voxel `next` when `open`. Returns
-    /// the point's `voxel << 32 | member slot`, or [`DROPPED`] when the key is absent and
-    /// not opened or its voxel is full; and whether a voxel opened.
+    /// the point's place (voxel and member slot, see [`CellMap::place`]), or [`DROPPED`]
+    /// when the key is absent and not opened or its voxel is full; and whether a voxel opened.
     fn add(&mut self, key: u64, next: u32, open: bool) -> (u64, bool);
+    /// How [`CellMap::add`] packs a place.
+    fn place(&self) -> Place;
     /// `(key, id, count)` of every voxel.
     fn for_each(&self, f: impl FnMut(u64, u32, u32));
+}
+
+/// A point's voxel `(place >> id_shift) & id_mask` and member slot `place & slot_mask`.
+#[derive(Clone, Copy)]
+struct Place {
+    id_shift: u32,
+    id_mask: u64,
+    slot_mask: u64,
+}
+
+impl Place {
+    #[inline(always)]
+    fn split(self, place: u64) -> (usize, usize) {
+        (((place >> self.id_shift) & self.id_mask) as usize, (place & self.slot_mask) as usize)
+    }
 }
 
 /// Table slots (a power of two) for `capacity` keys and the shift that maps a hash to a slot.
@@ -237,6 +266,7 @@ impl<'a> CellMap<'a> for PackedMap<'a> {
         prefetch_read(self.slots.as_ptr().wrapping_add(home(key, self.shift)));
     }
 
+    /// The place of a point is its slot's value before counting it.
     #[inline(always)]
     fn add(&mut self, key: u64, next: u32, open: bool) -> (u64, bool) {
         let mask = self.slots.len() - 1;
@@ -244,15 +274,17 @@ impl<'a> CellMap<'a> for PackedMap<'a> {
         while self.slots[i] != EMPTY && self.slots[i] >> self.key_shift != key {
             i = (i + 1) & mask;
         }
-        let s = self.slots[i];
-        let new = s == EMPTY;
-        let (id, count) = if new { (next, 0) } else { self.unpack(s) };
-        let kept = (!new | open) & ((count as u64) < self.max_count);
-        let filled = key << self.key_shift | (id as u64) << self.count_bits | (count as u64 + kept as u64);
+        let new = self.slots[i] == EMPTY;
         // Selects, not branches: whether a key is new is a coin flip in a LiDAR sweep.
-        self.slots[i] = if new & !open { EMPTY } else { filled };
-        let placed = (id as u64) << 32 | count as u64;
-        (if kept { placed } else { DROPPED }, new & open)
+        let s = if new { key << self.key_shift | (next as u64) << self.count_bits } else { self.slots[i] };
+        let kept = (!new | open) & ((s & ((1 << self.count_bits) - 1)) < self.max_count);
+        self.slots[i] = if new & !open { EMPTY } else { s + kept as u64 };
+        (if kept { s } else { DROPPED }, new & open)
+    }
+
+    fn place(&self) -> Place {
+        let id_bits = self.key_shift - self.count_bits;
+        Place { id_shift: self.count_bits, id_mask: (1 << id_bits) - 1, slot_mask: (1 << self.count_bits) - 1 }
     }
 
     fn for_each(&self, mut f: impl FnMut(u64, u32, u32)) {
@@ -300,6 +332,10 @@ impl<'a> CellMap<'a> for WideMap<'a> {
         }
         *v += 1;
         (*v - 1, opened)
+    }
+
+    fn place(&self) -> Place {
+        Place { id_shift: 32, id_mask: u32::MAX as u64, slot_mask: u32::MAX as u64 }
     }
 
     fn for_each(&self, mut f: impl FnMut(u64, u32, u32)) {
@@ -351,10 +387,10 @@ fn set_len<T: Copy + Default>(v: &mut Vec<T>, len: usize, argument: &'static str
 const PREFETCH_DISTANCE: usize = 16;
 
 /// The sequential pass: input order defines voxel ids and member order. Turns each
-/// key of `s.keys` into the point's `voxel << 32 | slot` (or [`DROPPED`]) and fills
-/// `voxel_keys` and `offsets`; returns the number of voxels.
+/// key of `s.keys` into the point's place (or [`DROPPED`]) and fills `voxel_keys` and
+/// `offsets`; returns the number of voxels and how places are packed.
 #[inline(always)]
-fn assign<'a, M: CellMap<'a>>(s: &'a mut Scratch, slots: usize, max_voxels: usize) -> Result<usize> {
+fn assign<'a, M: CellMap<'a>>(s: &'a mut Scratch, slots: usize, max_voxels: usize) -> Result<(usize, Place)> {
     let Scratch { keys, table, voxel_keys, offsets, .. } = s;
     let mut map = M::new(table, max_voxels, slots);
     let mut num_voxels = 0usize;
@@ -382,12 +418,12 @@ fn assign<'a, M: CellMap<'a>>(s: &'a mut Scratch, slots: usize, max_voxels: usiz
         total += *o;
         *o = total;
     }
-    Ok(num_voxels)
+    Ok((num_voxels, map.place()))
 }
 
 /// [`assign`] with a [`PackedMap`], compiled for BMI2 where the CPU has it: its shifts
 /// by the run-time field widths then take one instruction instead of three.
-fn assign_packed(s: &mut Scratch, slots: usize, max_voxels: usize) -> Result<usize> {
+fn assign_packed(s: &mut Scratch, slots: usize, max_voxels: usize) -> Result<(usize, Place)> {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("bmi2") {
         // SAFETY: the feature was detected at run time.
@@ -398,19 +434,20 @@ fn assign_packed(s: &mut Scratch, slots: usize, max_voxels: usize) -> Result<usi
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "bmi2")]
-unsafe fn assign_packed_bmi2(s: &mut Scratch, slots: usize, max_voxels: usize) -> Result<usize> {
+unsafe fn assign_packed_bmi2(s: &mut Scratch, slots: usize, max_voxels: usize) -> Result<(usize, Place)> {
     assign::<PackedMap>(s, slots, max_voxels)
 }
 
 /// Lists each voxel's points (in input order) from the slots [`assign`] gave them.
 /// Both the offsets and the members fit in L2 for a LiDAR sweep, unlike a dense
 /// `(max_voxels, max_points)` table.
-fn gather_members(s: &mut Scratch) -> Result<()> {
+fn gather_members(s: &mut Scratch, place: Place) -> Result<()> {
     let total = *s.offsets.last().unwrap_or(&0) as usize;
     set_len(&mut s.members, total, "points")?;
     for (i, &d) in s.keys.iter().enumerate() {
         if d != DROPPED {
-            s.members[(s.offsets[(d >> 32) as usize] + d as u32) as usize] = i as u32;
+            let (voxel, slot) = place.split(d);
+            s.members[s.offsets[voxel] as usize + slot] = i as u32;
         }
     }
     Ok(())
@@ -614,10 +651,17 @@ pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_point
     let wide = !PackedMap::fits(grid.key_bits, max_voxels, slots);
     let mut s = take_scratch();
     let out = threads::install(|| {
+        let t0 = std::time::Instant::now();
         set_len(&mut s.keys, n, "points")?;
         cell_keys(&mut s.keys, points, num_features, grid);
-        let m = if wide { assign::<WideMap>(&mut s, slots, max_voxels)? } else { assign_packed(&mut s, slots, max_voxels)? };
-        gather_members(&mut s)?;
+        phase(0, t0);
+        let t1 = std::time::Instant::now();
+        let (m, place) = if wide { assign::<WideMap>(&mut s, slots, max_voxels)? } else { assign_packed(&mut s, slots, max_voxels)? };
+        phase(1, t1);
+        let t2 = std::time::Instant::now();
+        gather_members(&mut s, place)?;
+        phase(2, t2);
+        let t3 = std::time::Instant::now();
         // Parallel fill: every value written once, no separate zeroing pass.
         let mut voxels: Vec<f32> = buffer(m.checked_mul(stride).ok_or_else(too_large)?, "max_points_per_voxel")?;
         let mut coords = vec![0i32; m * 3];
@@ -630,6 +674,7 @@ pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_point
         // SAFETY: the loop above wrote all m * stride values.
         unsafe { voxels.set_len(m * stride) };
         let num_points = s.offsets.windows(2).map(|w| (w[1] - w[0]) as i32).collect();
+        phase(3, t3);
         Ok(Voxels { voxels, coords, num_points })
     });
     return_scratch(s);
