@@ -24,18 +24,6 @@
 use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
-#[doc(hidden)]
-pub static KNOB: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-#[doc(hidden)]
-pub static PHASES: [std::sync::atomic::AtomicU64; 5] = [const { std::sync::atomic::AtomicU64::new(0) }; 5];
-#[inline(always)]
-#[allow(dead_code)]
-fn knob() -> usize {
-    KNOB.load(std::sync::atomic::Ordering::Relaxed)
-}
-fn phase(k: usize, t: std::time::Instant) {
-    PHASES[k].store(t.elapsed().as_nanos() as u64, std::sync::atomic::Ordering::Relaxed);
-}
 
 use crate::buffers::buffer;
 use crate::error::{Error, Result};
@@ -559,32 +547,43 @@ fn cell_keys(keys: &mut [u64], points: &[f32], num_features: usize, grid: &Voxel
     });
 }
 
-/// Voxels per parallel job of the fill, and voxels assembled at once (a block stays in
-/// L1 while its rows are copied in).
+/// Voxels per parallel job of the fill, and output floats assembled at once (a block
+/// stays in L1 while its rows are copied in).
 const FILL_CHUNK: usize = 2048;
-const BLOCK_VOXELS: usize = 32;
+const BLOCK_FLOATS: usize = 4096;
 
-/// Copies `src` to `dst` with non-temporal stores where `dst` is 16-byte aligned: the
-/// output is written once and read much later, so fetching its lines first (as
-/// ordinary stores do) would double the memory traffic of the fill.
+/// Floats of a cache line.
+const LINE: usize = 16;
+
+/// Copies `src` to `dst`, whole cache lines with non-temporal stores: the output is
+/// written once and read much later, so fetching its lines first (as ordinary stores
+/// do) would double the memory traffic of the fill. The partial lines at either end
+/// get ordinary stores, so a line is never split between the two kinds (a partly
+/// written write-combining line goes to memory piecemeal).
 fn stream_copy(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
+    let head = dst.as_ptr().align_offset(LINE * 4).min(dst.len());
+    let (a, rest) = dst.split_at_mut(head);
+    for (d, &x) in a.iter_mut().zip(src) {
+        d.write(x);
+    }
+    let mut lines = rest.chunks_exact_mut(LINE);
+    let mut from = src[head..].chunks_exact(LINE);
+    for (d, x) in (&mut lines).zip(&mut from) {
+        stream_line(d, x);
+    }
+    for (d, &x) in lines.into_remainder().iter_mut().zip(from.remainder()) {
+        d.write(x);
+    }
+}
+
+/// Writes one 64-byte aligned line without reading it first.
+#[inline(always)]
+fn stream_line(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
     #[cfg(target_arch = "x86_64")]
-    {
+    for k in (0..LINE).step_by(4) {
         use std::arch::x86_64::{_mm_loadu_ps, _mm_stream_ps};
-        let head = dst.as_ptr().align_offset(16).min(dst.len());
-        let (a, rest) = dst.split_at_mut(head);
-        for (d, &x) in a.iter_mut().zip(src) {
-            d.write(x);
-        }
-        let mut d4 = rest.chunks_exact_mut(4);
-        let mut s4 = src[head..].chunks_exact(4);
-        for (d, x) in (&mut d4).zip(&mut s4) {
-            // SAFETY: `d` is 4 floats at a 16-byte aligned address; SSE2 is part of x86_64.
-            unsafe { _mm_stream_ps(d.as_mut_ptr() as *mut f32, _mm_loadu_ps(x.as_ptr())) };
-        }
-        for (d, &x) in d4.into_remainder().iter_mut().zip(s4.remainder()) {
-            d.write(x);
-        }
+        // SAFETY: `dst` is a 64-byte aligned line of 16 floats; SSE2 is part of x86_64.
+        unsafe { _mm_stream_ps(dst.as_mut_ptr().add(k) as *mut f32, _mm_loadu_ps(src.as_ptr().add(k))) };
     }
     #[cfg(not(target_arch = "x86_64"))]
     for (d, &x) in dst.iter_mut().zip(src) {
@@ -602,7 +601,8 @@ fn stream_fence() {
 }
 
 /// Writes voxels `v0..v0 + cells.len() / 3` into `dst` (`stride` values each: the
-/// member rows, then zeros) and their cells.
+/// member rows, then zeros) and their cells. Blocks start on cache lines of `dst`; a
+/// voxel across a block boundary is assembled for both blocks.
 #[allow(clippy::too_many_arguments)]
 fn fill_chunk<const F: usize>(
     dst: &mut [MaybeUninit<f32>],
@@ -614,20 +614,26 @@ fn fill_chunk<const F: usize>(
     grid: &VoxelGrid,
 ) {
     let f = width::<F>(num_features);
-    let stride = dst.len() / (cells.len() / 3);
-    let mut block = vec![0f32; stride * BLOCK_VOXELS];
-    for (b, out) in dst.chunks_mut(stride * BLOCK_VOXELS).enumerate() {
-        let block = &mut block[..out.len()];
+    let count = cells.len() / 3;
+    let stride = dst.len() / count;
+    let block_len = BLOCK_FLOATS.next_multiple_of(LINE).max(LINE);
+    let mut block = vec![0f32; block_len + LINE + 2 * stride];
+    let mut lo = 0;
+    while lo < dst.len() {
+        // The first block ends on a line boundary of `dst`, later ones are whole lines.
+        let hi = if lo == 0 { dst.as_ptr().align_offset(LINE * 4) + block_len } else { lo + block_len }.min(dst.len());
+        let (first, last) = (lo / stride, hi.div_ceil(stride));
+        let block = &mut block[..(last - first) * stride];
         block.fill(0.0);
-        let first = v0 + b * BLOCK_VOXELS;
-        for (j, ends) in s.offsets[first..=first + out.len() / stride].windows(2).enumerate() {
+        for (j, ends) in s.offsets[v0 + first..=v0 + last].windows(2).enumerate() {
             let at = j * stride;
             for (k, &i) in s.members[ends[0] as usize..ends[1] as usize].iter().enumerate() {
                 let i = i as usize * f;
                 block[at + k * f..at + (k + 1) * f].copy_from_slice(&points[i..i + f]);
             }
         }
-        stream_copy(out, block);
+        stream_copy(&mut dst[lo..hi], &block[lo - first * stride..hi - first * stride]);
+        lo = hi;
     }
     stream_fence();
     for (j, cell) in cells.chunks_exact_mut(3).enumerate() {
@@ -651,17 +657,10 @@ pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_point
     let wide = !PackedMap::fits(grid.key_bits, max_voxels, slots);
     let mut s = take_scratch();
     let out = threads::install(|| {
-        let t0 = std::time::Instant::now();
         set_len(&mut s.keys, n, "points")?;
         cell_keys(&mut s.keys, points, num_features, grid);
-        phase(0, t0);
-        let t1 = std::time::Instant::now();
         let (m, place) = if wide { assign::<WideMap>(&mut s, slots, max_voxels)? } else { assign_packed(&mut s, slots, max_voxels)? };
-        phase(1, t1);
-        let t2 = std::time::Instant::now();
         gather_members(&mut s, place)?;
-        phase(2, t2);
-        let t3 = std::time::Instant::now();
         // Parallel fill: every value written once, no separate zeroing pass.
         let mut voxels: Vec<f32> = buffer(m.checked_mul(stride).ok_or_else(too_large)?, "max_points_per_voxel")?;
         let mut coords = vec![0i32; m * 3];
@@ -674,7 +673,6 @@ pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_point
         // SAFETY: the loop above wrote all m * stride values.
         unsafe { voxels.set_len(m * stride) };
         let num_points = s.offsets.windows(2).map(|w| (w[1] - w[0]) as i32).collect();
-        phase(3, t3);
         Ok(Voxels { voxels, coords, num_points })
     });
     return_scratch(s);
