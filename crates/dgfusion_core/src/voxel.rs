@@ -616,7 +616,8 @@ fn fill_chunk<const F: usize>(
     let f = width::<F>(num_features);
     let count = cells.len() / 3;
     let stride = dst.len() / count;
-    let block_len = BLOCK_FLOATS.next_multiple_of(LINE).max(LINE);
+    // At least two voxels a block, so a voxel is assembled at most twice however long.
+    let block_len = BLOCK_FLOATS.max(2 * stride).next_multiple_of(LINE);
     let mut block = vec![0f32; block_len + LINE + 2 * stride];
     let mut lo = 0;
     while lo < dst.len() {
@@ -829,6 +830,21 @@ mod tests {
             for (max_points, max_voxels) in [(2, 100_000), (1, 5_000), (3, 9_000)] {
                 let got = voxelize(&pts, f, &grid, max_points, max_voxels).unwrap();
                 assert_eq!(got, reference(&pts, f, vs, R, max_points, max_voxels));
+            }
+        }
+    }
+
+    #[test]
+    fn voxels_longer_than_a_fill_block() {
+        // 3000 slots of 5 floats: every voxel is longer than BLOCK_FLOATS.
+        let (vs, f) = ([0.5, 0.5, 1.0], 5);
+        let pts = uniform(2_500 * f, -2.2, 2.2, 11);
+        for threads_n in [1, 2] {
+            threads::set_num_threads(threads_n).unwrap();
+            let grid = VoxelGrid::new(vs, R).unwrap();
+            for max_voxels in [3, 200] {
+                let got = voxelize(&pts, f, &grid, 3_000, max_voxels).unwrap();
+                assert_eq!(got, reference(&pts, f, vs, R, 3_000, max_voxels));
             }
         }
     }
