@@ -350,15 +350,17 @@ struct Scratch {
     members: Vec<u32>,
 }
 
-/// One cached [`Scratch`]; concurrent calls beyond the first use fresh ones.
+/// One cached [`Scratch`]; concurrent calls beyond the first use fresh ones. The lock
+/// is only tried, never waited for: a process forked while another thread held it
+/// (a DataLoader worker) must not block on it.
 static SCRATCH: std::sync::Mutex<Option<Scratch>> = std::sync::Mutex::new(None);
 
 fn take_scratch() -> Scratch {
-    SCRATCH.lock().map(|mut s| s.take()).unwrap_or_default().unwrap_or_default()
+    SCRATCH.try_lock().ok().and_then(|mut s| s.take()).unwrap_or_default()
 }
 
 fn return_scratch(scratch: Scratch) {
-    if let Ok(mut s) = SCRATCH.lock() {
+    if let Ok(mut s) = SCRATCH.try_lock() {
         *s = Some(scratch);
     }
 }
