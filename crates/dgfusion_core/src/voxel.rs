@@ -107,7 +107,7 @@ impl VoxelGrid {
             // For v >= 0 truncation is floor. The clamp (NaN goes to 0) keeps the
             // conversion in range, so it needs no saturation code and vectorises.
             let clamped = v.max(0.0).min(self.size_f[k] - 1.0);
-            // SAFETY: `clamped` is an integer-valued or fractional float in [0, n - 1] with n < 2^30.
+            // SAFETY: `clamped` is a finite float in [0, n - 1] with n < 2^30.
             c[k] = unsafe { clamped.to_int_unchecked::<u32>() };
         }
         (c, inside)
@@ -337,8 +337,8 @@ impl<'a> CellMap<'a> for WideMap<'a> {
 /// call neither faults them in again nor zeroes them.
 #[derive(Default)]
 struct Scratch {
-    /// Per point: its cell key, then (after [`assign`]) `voxel << 32 | member slot`,
-    /// [`DROPPED`] for points no voxel keeps.
+    /// Per point: its cell key, then (after [`assign`]) its [`Place`], [`DROPPED`] for
+    /// points no voxel keeps.
     keys: Vec<u64>,
     /// Hash table of the cell map.
     table: Vec<u64>,
