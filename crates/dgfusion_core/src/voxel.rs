@@ -166,7 +166,7 @@ trait CellMap<'a>: Sized {
     /// How [`CellMap::add`] packs a place.
     fn place(&self) -> Place;
     /// `(key, id, count)` of every voxel.
-    fn for_each(&self, f: impl FnMut(u64, u32, u32));
+    fn for_each(&self, f: impl FnMut(u64, usize, usize));
 }
 
 /// A point's voxel `(place >> id_shift) & id_mask` and member slot `place & slot_mask`.
@@ -224,8 +224,9 @@ fn reset(table: &mut Vec<u64>, len: usize) -> &mut [u64] {
 struct PackedMap<'a> {
     slots: &'a mut [u64],
     shift: u32,
-    count_bits: u32,
     key_shift: u32,
+    /// Id and count of a slot: a slot before counting is the place of the point counted.
+    place: Place,
     max_count: u64,
 }
 
@@ -234,19 +235,14 @@ impl PackedMap<'_> {
     fn fits(key_bits: u32, capacity: usize, max_count: usize) -> bool {
         key_bits + id_bits(capacity) + bits_below(max_count as u64 + 1) <= 64
     }
-
-    #[inline]
-    fn unpack(&self, s: u64) -> (u32, u32) {
-        let low = |bits: u32, v: u64| (v & ((1 << bits) - 1)) as u32;
-        (low(self.key_shift - self.count_bits, s >> self.count_bits), low(self.count_bits, s))
-    }
 }
 
 impl<'a> CellMap<'a> for PackedMap<'a> {
     fn new(table: &'a mut Vec<u64>, capacity: usize, max_count: usize) -> Self {
         let (n, shift) = slots_for(capacity);
-        let count_bits = bits_below(max_count as u64 + 1);
-        PackedMap { slots: reset(table, n), shift, count_bits, key_shift: count_bits + id_bits(capacity), max_count: max_count as u64 }
+        let (count_bits, ids) = (bits_below(max_count as u64 + 1), id_bits(capacity));
+        let place = Place { id_shift: count_bits, id_mask: (1 << ids) - 1, slot_mask: (1 << count_bits) - 1 };
+        PackedMap { slots: reset(table, n), shift, key_shift: count_bits + ids, place, max_count: max_count as u64 }
     }
 
     #[inline]
@@ -264,20 +260,19 @@ impl<'a> CellMap<'a> for PackedMap<'a> {
         }
         let new = self.slots[i] == EMPTY;
         // Selects, not branches: whether a key is new is a coin flip in a LiDAR sweep.
-        let s = if new { key << self.key_shift | (next as u64) << self.count_bits } else { self.slots[i] };
-        let kept = (!new | open) & ((s & ((1 << self.count_bits) - 1)) < self.max_count);
+        let s = if new { key << self.key_shift | (next as u64) << self.place.id_shift } else { self.slots[i] };
+        let kept = (!new | open) & ((s & self.place.slot_mask) < self.max_count);
         self.slots[i] = if new & !open { EMPTY } else { s + kept as u64 };
         (if kept { s } else { DROPPED }, new & open)
     }
 
     fn place(&self) -> Place {
-        let id_bits = self.key_shift - self.count_bits;
-        Place { id_shift: self.count_bits, id_mask: (1 << id_bits) - 1, slot_mask: (1 << self.count_bits) - 1 }
+        self.place
     }
 
-    fn for_each(&self, mut f: impl FnMut(u64, u32, u32)) {
+    fn for_each(&self, mut f: impl FnMut(u64, usize, usize)) {
         for &s in self.slots.iter().filter(|&&s| s != EMPTY) {
-            let (id, count) = self.unpack(s);
+            let (id, count) = self.place.split(s);
             f(s >> self.key_shift, id, count);
         }
     }
@@ -326,9 +321,10 @@ impl<'a> CellMap<'a> for WideMap<'a> {
         Place { id_shift: 32, id_mask: u32::MAX as u64, slot_mask: u32::MAX as u64 }
     }
 
-    fn for_each(&self, mut f: impl FnMut(u64, u32, u32)) {
+    fn for_each(&self, mut f: impl FnMut(u64, usize, usize)) {
         for pair in self.slots.chunks_exact(2).filter(|p| p[0] != EMPTY) {
-            f(pair[0], (pair[1] >> 32) as u32, pair[1] as u32);
+            let (id, count) = self.place().split(pair[1]);
+            f(pair[0], id, count);
         }
     }
 }
@@ -400,8 +396,8 @@ fn assign<'a, M: CellMap<'a>>(s: &'a mut Scratch, slots: usize, max_voxels: usiz
     set_len(voxel_keys, num_voxels, "max_voxels")?;
     set_len(offsets, num_voxels + 1, "max_voxels")?;
     map.for_each(|key, id, count| {
-        voxel_keys[id as usize] = key;
-        offsets[id as usize + 1] = count;
+        voxel_keys[id] = key;
+        offsets[id + 1] = count as u32;
     });
     let mut total = 0;
     for o in offsets.iter_mut() {
