@@ -102,7 +102,7 @@ def voxelize(
     in the order of their first point; once ``max_voxels`` exist, points opening a
     new voxel are dropped but later points still fill existing voxels. A voxel keeps
     its first ``max_points_per_voxel`` points in input order; empty slots are zero.
-    The working memory (about 6 MB for a 300,000-point sweep) is kept for the next call.
+    The working memory (about 10 MB for a 300,000-point sweep) is kept for the next call.
 
     Args:
         points: ``(N, F)``, ``F >= 3``, columns ``x, y, z, ...``.
