@@ -363,7 +363,7 @@ mod tests {
         assert!(err(top_peaks(&map, &[1], 2, 3, 2, 2, 0.0)).starts_with("kernel:"));
         assert!(err(top_peaks(&map, &[1], 2, 3, 3, 2, f32::NAN)).starts_with("min_logit:"));
         assert_eq!(top_peaks(&[], &[], 4, 4, 3, 5, 0.0).unwrap().k, 0);
-        assert_eq!(top_peaks(&map, &[1], 2, 3, 3, 0, 0.0).unwrap().logits, vec![]);
+        assert_eq!(top_peaks(&map, &[1], 2, 3, 3, 0, 0.0).unwrap().logits, Vec::<f32>::new());
     }
 
     proptest! {
