@@ -427,7 +427,7 @@ unsafe fn assign_packed_bmi2(s: &mut Scratch, slots: usize, max_voxels: usize) -
 
 /// Copies each kept point's row to its place in `rows`: voxel after voxel, members in
 /// input order. The points are read in order (streamed, unlike the voxel-order reads of
-/// a list of member indices: 10 % faster when other work has flushed the caches).
+/// a list of member indices: 5-10 % faster when other work has flushed the caches).
 fn gather_rows<const F: usize>(s: &mut Scratch, place: Place, points: &[f32], num_features: usize) -> Result<()> {
     let f = width::<F>(num_features);
     let Scratch { keys, offsets, rows, .. } = s;
