@@ -194,6 +194,19 @@ def test_empty_inputs_give_a_copy():
     assert ops.four_neighbour_scatter(empty_map, [1.0], [1.0], np.zeros((1, 0), np.float32), [1.0]).shape == (0, 4, 5)
 
 
+def test_large_maps_reuse_freed_memory_never_live_memory():
+    args = inputs(np.random.default_rng(3), 64, 128, 128, 300)  # a 4 MB map: its buffer is recycled
+    first = ops.four_neighbour_scatter(*args)
+    second = ops.four_neighbour_scatter(*args)
+    assert not np.shares_memory(first, second)
+    np.testing.assert_allclose(first, loop_reference(*args), rtol=1e-5, atol=1e-5)
+    address = first.ctypes.data
+    del first
+    third = ops.four_neighbour_scatter(*args)
+    assert third.ctypes.data == address
+    np.testing.assert_array_equal(third, second)
+
+
 def test_thread_count_invariance():
     """Dense enough for the parallel channel blocks and feature chunks; bit-identical."""
     rng = np.random.default_rng(9)

@@ -231,6 +231,54 @@ def test_unallocatable_output_is_an_error_not_an_abort():
     assert voxels.shape == (1, 1000, 4) and num.tolist() == [4]
 
 
+def big_voxels(points, max_points=200):
+    """A voxel buffer of over 4 MB (recycled sizes) from a small cloud: many slots a voxel."""
+    return voxelize(points, VOXEL, RANGE, max_points, 100_000)
+
+
+def test_output_memory_is_recycled_once_freed():
+    pts = synthetic_cloud(6000, 5)
+    first = big_voxels(pts)
+    assert first[0].nbytes >= 4 << 20
+    want = [np.array(a, copy=True) for a in first]
+    address = first[0].ctypes.data
+    del first
+    again = big_voxels(pts)
+    assert again[0].ctypes.data == address  # the freed buffer served the next call
+    assert_same(again, want)
+
+
+def test_live_outputs_are_never_overwritten():
+    pts = synthetic_cloud(6000, 5)
+    first = big_voxels(pts)
+    want = np.array(first[0], copy=True)
+    tensor = voxelize(torch.from_numpy(pts), VOXEL, RANGE, 200, 100_000)[0]  # shares its array's memory
+    first[0][:] = -1.0  # outputs are writable and their own
+    other = big_voxels(synthetic_cloud(6000, 5, seed=1))
+    again = big_voxels(pts)
+    addresses = {a.ctypes.data for a in (first[0], other[0], again[0])} | {tensor.data_ptr()}
+    assert len(addresses) == 4
+    assert (first[0] == -1.0).all()
+    np.testing.assert_array_equal(tensor.numpy(), want)
+    np.testing.assert_array_equal(again[0], want)
+
+
+@pytest.mark.skipif(not hasattr(__import__("resource"), "getrusage"), reason="needs getrusage")
+def test_large_outputs_are_not_faulted_in_again():
+    """glibc unmaps blocks of 32 MB and more on free; a recycled buffer's pages stay mapped."""
+    import resource
+
+    pts = synthetic_cloud(2000, 5)
+    pages = big_voxels(pts, max_points=4000)[0].nbytes // 4096
+    assert pages * 4096 >= 40 << 20
+    faults = []
+    for _ in range(3):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        big_voxels(pts, max_points=4000)
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    assert min(faults) < pages // 10, (faults, pages)
+
+
 def test_thread_count_validation():
     with pytest.raises(ValueError, match="n"):
         set_num_threads(0)

@@ -21,13 +21,13 @@ use std::ops::{Add, AddAssign, Mul};
 
 use rayon::prelude::*;
 
-use crate::buffers::buffer;
+use crate::buffers::{buffer, recycled, Recyclable};
 use crate::cells::check_cells;
 use crate::error::{Error, Result};
 use crate::threads;
 
 /// The element types the kernels run on (`f32` for training, `f64` for gradcheck).
-pub trait Real: Copy + Default + Send + Sync + PartialEq + Add<Output = Self> + Mul<Output = Self> + AddAssign + 'static {
+pub trait Real: Copy + Default + Send + Sync + PartialEq + Add<Output = Self> + Mul<Output = Self> + AddAssign + Recyclable {
     /// `cells[p * C + ch] = planes[ch][p]` for the `C = planes.len()` planes of one band:
     /// the `(C, cells)` -> `(cells, C)` copy of the dense forward, in tiles of [`TILE`]
     /// cells so that the strided side stays in L1.
@@ -333,7 +333,7 @@ fn forward_banded<T: Real>(bev: &[T], channels: usize, plan: &CellPlan, features
         }
     }
     // Each band owns its rows of every output plane.
-    let mut out: Vec<T> = buffer(bev.len(), "bev")?;
+    let mut out: Vec<T> = recycled(bev.len(), "bev")?;
     let mut band_planes: Vec<Vec<&mut [MaybeUninit<T>]>> = (0..bands).map(|_| Vec::with_capacity(c)).collect();
     for plane in out.spare_capacity_mut()[..bev.len()].chunks_mut(hw) {
         let mut rest = plane;

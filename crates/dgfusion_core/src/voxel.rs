@@ -26,7 +26,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use crate::buffers::buffer;
+use crate::buffers::recycled;
 use crate::error::{Error, Result};
 use crate::threads;
 
@@ -635,6 +635,8 @@ fn fill_chunk(dst: &mut [MaybeUninit<f32>], cells: &mut [i32], v0: usize, s: &Sc
 /// Hard voxelisation of `points` (row-major `(N, num_features)`, x y z first).
 ///
 /// `max_points >= 1` slots per voxel, at most `max_voxels` voxels (0 gives none).
+/// The voxel buffer may be a recycled one; hand it back with
+/// [`recycle`](crate::buffers::recycle) when done to spare the next call fresh pages.
 pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_points: usize, max_voxels: usize) -> Result<Voxels> {
     let n = check_points(points, num_features)?;
     if max_points == 0 {
@@ -653,7 +655,7 @@ pub fn voxelize(points: &[f32], num_features: usize, grid: &VoxelGrid, max_point
         let (m, place) = if wide { assign::<WideMap>(&mut s, slots, max_voxels)? } else { assign_packed(&mut s, slots, max_voxels)? };
         by_width!(gather_rows, num_features, &mut s, place, points, num_features)?;
         // Parallel fill: every value written once, no separate zeroing pass.
-        let mut voxels: Vec<f32> = buffer(m.checked_mul(stride).ok_or_else(too_large)?, "max_points_per_voxel")?;
+        let mut voxels: Vec<f32> = recycled(m.checked_mul(stride).ok_or_else(too_large)?, "max_points_per_voxel")?;
         let mut coords = vec![0i32; m * 3];
         let s = &s;
         voxels.spare_capacity_mut()[..m * stride]

@@ -102,7 +102,10 @@ def voxelize(
     in the order of their first point; once ``max_voxels`` exist, points opening a
     new voxel are dropped but later points still fill existing voxels. A voxel keeps
     its first ``max_points_per_voxel`` points in input order; empty slots are zero.
-    The working memory (about 10 MB for a 300,000-point sweep) is kept for the next call.
+    The working memory (about 10 MB for a 300,000-point sweep) is kept for the next call,
+    and so is the memory of a freed ``voxels`` array of 4 MB or more (at most 4 buffers,
+    256 MB, per dtype): a later call reuses it instead of faulting fresh pages in, which
+    cost more than the voxelisation itself for outputs glibc maps afresh (32 MB and more).
 
     Args:
         points: ``(N, F)``, ``F >= 3``, columns ``x, y, z, ...``.

@@ -349,7 +349,8 @@ def four_neighbour_scatter(bev: Array, rows: Array, cols: Array, features: Array
     (the Rust backward on CPU). On CUDA the cell plan is computed from ``rows``/``cols``
     on the CPU and applied on the device with ``index_add_``; the map never leaves it.
     ``float32`` and ``float64`` run natively; other float dtypes go through ``float32``
-    on the CPU. Non-finite ``rows``/``cols`` are a ``ValueError``.
+    on the CPU. Non-finite ``rows``/``cols`` are a ``ValueError``. The memory of a map of
+    4 MB or more is recycled once the map is freed (as :func:`dgfusion.ops.voxelize`'s).
     """
     if not is_torch(bev, rows, cols, features, weights):
         b = as_array(bev, "bev", dtype=np.float64 if np.asarray(bev).dtype == np.float64 else np.float32)

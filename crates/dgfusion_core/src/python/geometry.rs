@@ -33,9 +33,9 @@ fn voxelize<'py>(
     let grid = voxel::VoxelGrid::new(voxel_size, point_cloud_range)?;
     let out = py.detach(|| voxel::voxelize(data, f, &grid, max_points_per_voxel, max_voxels))?;
     let m = out.num_voxels();
-    let voxels = PyArray1::from_vec(py, out.voxels).reshape([m, max_points_per_voxel, f])?;
+    let voxels = super::recycled_array3(py, out.voxels, [m, max_points_per_voxel, f])?;
     let coords = PyArray1::from_vec(py, out.coords).reshape([m, 3])?;
-    Ok((voxels.into_any(), coords.into_any(), PyArray1::from_vec(py, out.num_points)))
+    Ok((voxels, coords.into_any(), PyArray1::from_vec(py, out.num_points)))
 }
 
 #[pyfunction]

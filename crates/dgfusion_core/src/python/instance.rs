@@ -94,7 +94,7 @@ fn forward<'py, T: Real + Element>(
     let p = plan(&rows, &cols, h, w)?;
     let (b, f, wt) = (bev.as_slice()?, features.as_slice()?, weights.as_slice()?);
     let out = py.detach(|| scatter::scatter_forward(b, c, &p, f, wt))?;
-    Ok(PyArray1::from_vec(py, out).reshape([c, h, w])?.into_any())
+    super::recycled_array3(py, out, [c, h, w])
 }
 
 fn backward<'py, T: Real + Element>(
