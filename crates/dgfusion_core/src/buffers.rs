@@ -5,7 +5,7 @@
 //! Why recycle: glibc maps allocations of 32 MB and more (less, after some
 //! allocation patterns) straight from the kernel and unmaps them on free, so every
 //! call faulted its whole output in again. On the development VM a 34 MB voxel buffer
-//! took 37 ms a call that way, against 12 ms for the same work in reused memory.
+//! took 37 ms a call that way, against 11 ms for the same work in reused memory.
 //!
 //! No transparent-huge-page advice: with the common `defrag = madvise` setting the
 //! kernel may stall to compact memory when it faults such pages in. A caller that keeps
@@ -30,7 +30,7 @@ pub fn buffer<T>(len: usize, argument: &'static str) -> Result<Vec<T>> {
     Ok(v)
 }
 
-/// Element types with a pool of recycled buffers.
+/// Element types with a pool of recycled buffers (`f32` and `f64`).
 pub trait Recyclable: Sized + Send + 'static {
     fn pool() -> &'static Mutex<Vec<Vec<Self>>>;
 }
@@ -58,7 +58,7 @@ pub fn recycled<T: Recyclable>(len: usize, argument: &'static str) -> Result<Vec
         // Ties go to the most recently recycled buffer, the likeliest still in cache.
         let best = pool.iter().enumerate().rev().filter(|(_, v)| fits(v)).min_by_key(|(_, v)| v.capacity()).map(|(i, _)| i);
         if let Some(i) = best {
-            return Ok(pool.swap_remove(i));
+            return Ok(pool.remove(i)); // keeps the pool oldest first
         }
     }
     buffer(len, argument)
