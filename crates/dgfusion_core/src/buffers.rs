@@ -107,11 +107,15 @@ mod tests {
         recycle(small);
         recycle(again);
         recycle(other);
+        let mut latest = vec![];
         for _ in 0..MAX_RECYCLED + 2 {
-            recycle(vec![0i64; n]);
+            let v = vec![0i64; n];
+            latest.push(v.as_ptr());
+            recycle(v);
         }
+        // The oldest went first; the pool holds empty buffers, oldest first.
         let pool = i64::pool().lock().unwrap();
-        assert_eq!(pool.len(), MAX_RECYCLED);
+        assert_eq!(pool.iter().map(|v| v.as_ptr()).collect::<Vec<_>>(), latest[2..]);
         assert!(pool.iter().all(|v| v.is_empty() && v.capacity() * 8 >= MIN_RECYCLED_BYTES));
     }
 }
