@@ -263,6 +263,23 @@ def test_live_outputs_are_never_overwritten():
     np.testing.assert_array_equal(again[0], want)
 
 
+def test_concurrent_calls_from_python_threads():
+    """The GIL is released in the kernel: concurrent calls share the cached working memory
+    and the buffer pool only through try-locks, and each gets its own, correct output."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    clouds = [synthetic_cloud(4000, 5, seed=s) for s in range(4)]
+    want = [[np.array(a, copy=True) for a in big_voxels(c)] for c in clouds]
+
+    def run(i):
+        out = big_voxels(clouds[i % 4])
+        return i % 4, [np.array(a, copy=True) for a in out]  # `out` goes back to the pool
+
+    with ThreadPoolExecutor(4) as pool:
+        for i, got in pool.map(run, range(24)):
+            assert_same(got, want[i])
+
+
 @pytest.mark.skipif(not hasattr(__import__("resource"), "getrusage"), reason="needs getrusage")
 def test_large_outputs_are_not_faulted_in_again():
     """glibc unmaps blocks of 32 MB and more on free; a recycled buffer's pages stay mapped."""
