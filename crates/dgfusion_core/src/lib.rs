@@ -1,7 +1,7 @@
 //! Geometry and instance-matching kernels of dgfusion.
 //!
 //! Pure Rust on slices (nalgebra for geometry, rayon for parallelism); every
-//! function returns a [`Result`](error::Result) instead of panicking. The pyo3
+//! function returns a [`Result`] instead of panicking. The pyo3
 //! bindings live in the `python` module behind the `python` feature, so
 //! `cargo test` never links an interpreter.
 //!

@@ -29,7 +29,7 @@ use crate::threads;
 /// The element types the kernels run on (`f32` for training, `f64` for gradcheck).
 pub trait Real: Copy + Default + Send + Sync + PartialEq + Add<Output = Self> + Mul<Output = Self> + AddAssign + Recyclable {
     /// `cells[p * C + ch] = planes[ch][p]` for the `C = planes.len()` planes of one band:
-    /// the `(C, cells)` -> `(cells, C)` copy of the dense forward, in tiles of [`TILE`]
+    /// the `(C, cells)` -> `(cells, C)` copy of the dense forward, in tiles of `TILE`
     /// cells so that the strided side stays in L1.
     fn planes_to_cells(planes: &[&[Self]], cells: &mut [Self]) {
         tiled_planes_to_cells(planes, cells)
