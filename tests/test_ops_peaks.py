@@ -130,20 +130,44 @@ def test_bad_arguments_name_themselves():
         ops.heatmap_peaks(heat, 2, 2)
     with pytest.raises(ValueError, match="kernel"):
         ops.heatmap_peaks(heat, -1, 2)
-    with pytest.raises(ValueError, match="k:"):
+    with pytest.raises(TypeError, match="k:"):
         ops.heatmap_peaks(heat, 3, 1.5)
+    with pytest.raises(ValueError, match="k:"):
+        ops.heatmap_peaks(heat, 3, 2**64)
     with pytest.raises(ValueError, match="min_logit"):
         ops.heatmap_peaks(heat, 3, 2, min_logit=float("nan"))
     with pytest.raises(ValueError, match="groups"):
         ops.heatmap_peaks(heat, 3, 2, groups=[1, 2])
     with pytest.raises(ValueError, match="groups"):
         ops.heatmap_peaks(heat, 3, 2, groups=[2, 0])
+    for groups in (2, "2", [1.5, 0.5], [True, True]):
+        with pytest.raises(TypeError, match="groups"):
+            ops.heatmap_peaks(heat, 3, 2, groups=groups)
+    with pytest.raises(TypeError, match="heat"):
+        ops.heatmap_peaks(torch.zeros(2, 4, 4, device="meta"), 3, 2)
     with pytest.raises(TypeError, match="heat"):
         ops.heatmap_peaks(np.array([["a"]]), 3, 2)
     empty = ops.heatmap_peaks(np.zeros((0, 2, 4, 4), np.float32), 3, 2)
     assert empty.logits.shape == empty.cells.shape == (0, 2, 2)
     none = ops.heatmap_peaks(heat, 3, 0)
     assert none.logits.shape == (2, 0)
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 0, 16), (1, 3, 0, 0), (3, 5, 0)])
+def test_maps_of_no_cells_give_no_entries(shape):
+    # k' = min(k, max(groups) * H * W) = 0: one empty row per group.
+    out = ops.heatmap_peaks(np.zeros(shape, np.float32), 3, 10, groups=[1, 2])
+    assert out.logits.shape == out.channels.shape == out.cells.shape == (*shape[:-3], 2, 0)
+
+
+def test_a_k_beyond_the_map_ranks_every_cell():
+    # kernel 1: every cell is a peak, so k >= H * W lists them all in descending order.
+    heat = np.random.default_rng(0).standard_normal((1, 64, 64)).astype(np.float32)
+    out = ops.heatmap_peaks(heat, 1, 10**6)
+    order = np.argsort(-heat.reshape(-1), kind="stable")
+    assert out.logits.shape == (1, 64 * 64)
+    np.testing.assert_array_equal(out.cells[0], order)
+    np.testing.assert_array_equal(out.logits[0], heat.reshape(-1)[order])
 
 
 @pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last])

@@ -108,8 +108,12 @@ fn rank_group(peaks: &[Vec<(f32, usize)>], area: usize, logits: &mut [f32], chan
     // Descending logit; ties: lower channel, then lower cell.
     ranked.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
     ranked.truncate(logits.len());
-    let taken = |c: usize, p: usize| peaks[c].iter().any(|&(_, q)| q == p);
-    let fillers = (0..peaks.len()).flat_map(|c| (0..area).map(move |p| (c, p))).filter(|&(c, p)| !taken(c, p));
+    // A channel's peak cells are sorted only when its fillers are reached (rarely).
+    let fillers = peaks.iter().enumerate().flat_map(|(c, list)| {
+        let mut taken: Vec<usize> = list.iter().map(|&(_, p)| p).collect();
+        taken.sort_unstable();
+        (0..area).filter(move |p| taken.binary_search(p).is_err()).map(move |p| (c, p))
+    });
     let entries = ranked.iter().map(|&(v, c, p)| (v, c as i64, p as i64)).chain(fillers.map(|(c, p)| (FILLER, c as i64, p as i64)));
     for (((l, c), p), (v, ch, cell)) in logits.iter_mut().zip(channels.iter_mut()).zip(cells.iter_mut()).zip(entries) {
         (*l, *c, *p) = (v, ch, cell);
@@ -166,8 +170,10 @@ fn scan(
     min_logit: f32,
     mut is_peak: impl FnMut(usize, f32) -> Option<bool>,
 ) -> Option<Vec<(f32, usize)>> {
-    let mut best: Vec<(f32, usize)> = Vec::with_capacity(k + 1);
-    let mut floor = min_logit;
+    // Entries are pushed unsorted; at `k` entries, then at every `2 k`, the best `k` are
+    // selected and the floor rises (linear time however large `k` is).
+    let mut best: Vec<(f32, usize)> = Vec::with_capacity(k);
+    let (mut floor, mut full) = (min_logit, false);
     for (c, chunk) in map.chunks(SCAN).enumerate() {
         let start = c * SCAN;
         let tops = window.map(|w| &w[start..start + chunk.len()]);
@@ -180,22 +186,30 @@ fn scan(
             continue;
         }
         for (i, &v) in chunk.iter().enumerate() {
-            // A full list admits only strictly larger logits (a tie goes to the earlier cell).
-            let enters = if best.len() == k { v > floor } else { v >= floor };
+            // Once `k` entries reach the floor only strictly larger logits enter (a tie
+            // goes to the earlier cell).
+            let enters = if full { v > floor } else { v >= floor };
             // `v >= m` is false for NaN on either side: no peak.
             let below_window = tops.is_some_and(|m| v.partial_cmp(&m[i]).is_none_or(|o| o.is_lt()));
             if !enters || below_window || !is_peak(start + i, v)? {
                 continue;
             }
-            let at = best.partition_point(|&(b, _)| b >= v);
-            best.insert(at, (v, start + i));
-            best.truncate(k);
-            if best.len() == k {
-                floor = best[k - 1].0.max(min_logit);
+            best.push((v, start + i));
+            if best.len() == if full { 2 * k } else { k } {
+                best.select_nth_unstable_by(k - 1, ranked);
+                best.truncate(k);
+                (floor, full) = (best[k - 1].0, true);
             }
         }
     }
+    best.sort_unstable_by(ranked);
+    best.truncate(k);
     Some(best)
+}
+
+/// Descending logit, ties by ascending cell (logits here are never NaN).
+fn ranked(a: &(f32, usize), b: &(f32, usize)) -> std::cmp::Ordering {
+    b.0.total_cmp(&a.0).then(a.1.cmp(&b.1))
 }
 
 /// True when `v = map[p]` is at least every logit of its window (false with a NaN there).
