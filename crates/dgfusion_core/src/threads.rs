@@ -38,12 +38,19 @@ fn state() -> MutexGuard<'static, PoolState> {
     STATE.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-/// `DGFUSION_NUM_THREADS` when set to a positive integer, else the number of CPUs.
+/// The most threads a pool may have: more only adds start-up time and memory (a
+/// thread's stack) to CPU-bound kernels, and a typo of a few zeros would stall the
+/// process while it spawns them.
+pub const MAX_THREADS: usize = 1024;
+
+/// `DGFUSION_NUM_THREADS` when set to a positive integer (at most [`MAX_THREADS`]),
+/// else the number of CPUs.
 fn default_threads() -> usize {
     std::env::var(ENV_NUM_THREADS)
         .ok()
-        .and_then(|v| v.trim().parse::<usize>().ok())
+        .and_then(|v| v.trim().parse::<u128>().ok())
         .filter(|&n| n > 0)
+        .map(|n| n.min(MAX_THREADS as u128) as usize)
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
 }
 
@@ -59,10 +66,10 @@ fn forget_foreign_pool(s: &mut PoolState) {
     }
 }
 
-/// Sets the number of threads of the kernels' pool (`n >= 1`).
+/// Sets the number of threads of the kernels' pool (`1 <= n <=` [`MAX_THREADS`]).
 pub fn set_num_threads(n: usize) -> Result<()> {
-    if n == 0 {
-        return Err(Error::invalid("n", "expected a number of threads >= 1, got 0"));
+    if n == 0 || n > MAX_THREADS {
+        return Err(Error::invalid("n", format!("expected a number of threads in 1..={MAX_THREADS}, got {n}")));
     }
     let mut s = state();
     forget_foreign_pool(&mut s);
@@ -116,6 +123,8 @@ mod tests {
         assert_eq!(get_num_threads(), 3);
         assert_eq!(install(rayon::current_num_threads), 3);
         assert!(set_num_threads(0).is_err());
+        assert!(set_num_threads(MAX_THREADS + 1).is_err());
+        assert_eq!(get_num_threads(), 3);
         set_num_threads(before).unwrap();
     }
 }
