@@ -40,6 +40,9 @@ pub struct VoxelGrid {
     min: [f32; 3],
     /// Cells per axis as the exact integer-valued float spconv compares against.
     size_f: [f32; 3],
+    /// The largest cell index per axis as a float, the clamp of out-of-range points (0 for
+    /// an axis of no cells, whose points all drop).
+    top: [f32; 3],
     size: [u64; 3],
     /// Bit offset of each axis in a cell key (see [`VoxelGrid::key`]).
     shift: [u32; 3],
@@ -79,7 +82,8 @@ impl VoxelGrid {
         if key_bits > 63 {
             return Err(Error::invalid("voxel_size", format!("grid of {size:?} cells has too many cells (2^{key_bits})")));
         }
-        Ok(VoxelGrid { voxel_size, min: [range[0], range[1], range[2]], size_f, size, shift, key_bits })
+        let top = size_f.map(|n| (n - 1.0).max(0.0));
+        Ok(VoxelGrid { voxel_size, min: [range[0], range[1], range[2]], size_f, top, size, shift, key_bits })
     }
 
     /// Cells per axis `(nx, ny, nz)`.
@@ -107,8 +111,8 @@ impl VoxelGrid {
             inside &= (v >= 0.0) & (v < self.size_f[k]);
             // For v >= 0 truncation is floor. The clamp (NaN goes to 0) keeps the
             // conversion in range, so it needs no saturation code and vectorises.
-            let clamped = v.max(0.0).min(self.size_f[k] - 1.0);
-            // SAFETY: `clamped` is a finite float in [0, n - 1] with n < 2^30.
+            let clamped = v.max(0.0).min(self.top[k]);
+            // SAFETY: `clamped` is a finite float in [0, max(n - 1, 0)] with n < 2^30.
             c[k] = unsafe { clamped.to_int_unchecked::<u32>() };
         }
         (c, inside)
@@ -499,7 +503,7 @@ fn keys_of_rows<const F: usize>(keys: &mut [u64], points: &[f32], num_features: 
             }
             for j in 0..KEY_LANES {
                 inside[j] &= (v[j] >= 0.0) & (v[j] < grid.size_f[axis]);
-                let clamped = v[j].max(0.0).min(grid.size_f[axis] - 1.0);
+                let clamped = v[j].max(0.0).min(grid.top[axis]);
                 // SAFETY: as in `cell_unchecked`.
                 key[j] |= (unsafe { clamped.to_int_unchecked::<u32>() } as u64) << grid.shift[axis];
             }
@@ -797,6 +801,19 @@ mod tests {
         assert_eq!(bits_below(2), 1);
         assert_eq!(bits_below(1024), 10);
         assert_eq!(bits_below(1025), 11);
+    }
+
+    #[test]
+    fn an_axis_of_no_cells_drops_every_point() {
+        // round(0.4 / 1) = 0 cells along x (spconv's rule): no point has a cell, and the
+        // clamp stays at index 0 instead of going below it.
+        let grid = VoxelGrid::new([1.0; 3], [0.0, 0.0, 0.0, 0.4, 10.0, 10.0]).unwrap();
+        assert_eq!(grid.size(), [0, 10, 10]);
+        assert_eq!(grid.top, [0.0, 9.0, 9.0]);
+        let pts: Vec<f32> = (0..40).map(|i| (i % 4) as f32 * 0.1).collect();
+        assert_eq!(voxelize(&pts, 4, &grid, 5, 5).unwrap().num_voxels(), 0);
+        assert!(dynamic_voxelize(&pts, 4, &grid).unwrap().iter().all(|&c| c == -1));
+        assert_eq!(grid.cell(&[0.2, 1.0, 1.0]), None);
     }
 
     /// Deterministic uniform floats in `[lo, hi)` (a 64-bit LCG).
