@@ -264,6 +264,8 @@ B7 = np.zeros((3, 7), np.float32)
         (lambda: nms_bev(B7, np.zeros(3), "0.5"), TypeError, "iou_threshold"),
         (lambda: nms_bev(B7, np.zeros(3), 0.5, pre_max_size=-1), ValueError, "pre_max_size"),
         (lambda: nms_bev(B7, np.zeros(3), 0.5, post_max_size=2.0), TypeError, "post_max_size"),
+        (lambda: nms_bev(B7, np.zeros(3), 0.5, pre_max_size=2**64), ValueError, "pre_max_size"),
+        (lambda: boxes_iou_bev(torch.zeros((3, 7), device="meta"), B7), TypeError, "boxes_a"),
         (lambda: circle_nms(np.zeros((3, 3)), np.zeros(3), 1.0), ValueError, "centers"),
         (lambda: circle_nms(np.zeros((3, 2)), np.zeros(4), 1.0), ValueError, "scores"),
         (lambda: circle_nms(np.zeros((3, 2)), np.zeros(3), -1.0), ValueError, "min_distance"),

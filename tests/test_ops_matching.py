@@ -234,6 +234,12 @@ def test_shape_errors_name_the_argument():
         ops.match_instances(two, two, np.full((2, 4), np.inf, np.float32), f2, [0, 0], [0, 0])
     with pytest.raises(ValueError, match="iou_threshold"):
         ops.match_instances(two, two, f2, f2, [0, 0], [0, 0], iou_threshold=float("nan"))
+    with pytest.raises(TypeError, match="iou_threshold"):
+        ops.match_instances(two, two, f2, f2, [0, 0], [0, 0], iou_threshold="0.7")
+    with pytest.raises(ValueError, match="camera_labels"):  # not wrapped to a negative label
+        ops.match_instances(two, two, f2, f2, [0, 0], np.array([0, 2**63 + 5], np.uint64))
+    with pytest.raises(TypeError, match="lidar_labels"):
+        ops.match_instances(two, two, f2, f2, torch.zeros(2, dtype=torch.int64, device="meta"), [0, 0])
 
 
 def test_torch_in_torch_out_numpy_in_numpy_out():

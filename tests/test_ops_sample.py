@@ -46,6 +46,8 @@ def test_numpy_in_numpy_out_and_bad_input():
         ops.bilinear_sample(bev, [0.5], [0.5, 1.0])
     with pytest.raises(ValueError, match="bev"):
         ops.bilinear_sample(bev[0], [0.5], [0.5])
+    with pytest.raises(ValueError, match="rows"):
+        ops.bilinear_sample(bev, np.zeros((2, 3)), np.zeros(6))  # not flattened silently
     assert ops.bilinear_sample(bev, [], []).shape == (0, 2)
 
 

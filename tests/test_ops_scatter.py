@@ -179,6 +179,12 @@ def test_shape_errors_name_the_argument():
         ops.four_neighbour_scatter(bev[0], rows, cols, f, w)
     with pytest.raises(ValueError, match="features"):
         ops.four_neighbour_scatter(torch.from_numpy(bev), rows, cols, torch.from_numpy(f[:, :2]), w)
+    # Tensor path: what is not a real-valued array is a TypeError naming it.
+    t = torch.from_numpy(bev)
+    with pytest.raises(TypeError, match="features"):
+        ops.four_neighbour_scatter(t, rows, cols, [["a"] * 3] * 5, w)
+    with pytest.raises(TypeError, match="rows"):
+        ops.four_neighbour_scatter(t, torch.from_numpy(rows).to(torch.complex64), cols, f, w)
 
 
 def test_empty_inputs_give_a_copy():

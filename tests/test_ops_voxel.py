@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -201,6 +203,9 @@ def test_empty_inputs():
         (dict(max_voxels=-1), ValueError, "max_voxels"),
         (dict(max_voxels="10"), TypeError, "max_voxels"),
         (dict(voxel_size=(1e-12, 1e-12, 1e-12)), ValueError, "voxel_size"),  # grid too large
+        (dict(max_voxels=2**64), ValueError, "max_voxels"),
+        (dict(max_points_per_voxel=2**64), ValueError, "max_points_per_voxel"),
+        (dict(points=torch.zeros((4, 4), device="meta")), TypeError, "points"),
     ],
 )
 def test_bad_input_names_the_argument(kwargs, error, name):
@@ -297,10 +302,39 @@ def test_large_outputs_are_not_faulted_in_again():
 
 
 def test_thread_count_validation():
-    with pytest.raises(ValueError, match="n"):
-        set_num_threads(0)
+    before = get_num_threads()
+    for bad in (0, 1025, 2**64):
+        with pytest.raises(ValueError, match="n"):
+            set_num_threads(bad)
     with pytest.raises(TypeError, match="n"):
         set_num_threads(1.5)
+    assert get_num_threads() == before
+
+
+def test_thread_count_from_the_environment():
+    # DGFUSION_NUM_THREADS is read while no count was set: capped at 1024, and ignored
+    # (the CPU count, as with no variable) when it is not a positive integer. A fresh
+    # interpreter, as this one may have set a count.
+    code = """
+import os, dgfusion.ops as o
+os.environ.pop("DGFUSION_NUM_THREADS", None)
+counts = [o.get_num_threads()]
+for value in ("100000", "3", "0", "many"):
+    os.environ["DGFUSION_NUM_THREADS"] = value
+    counts.append(o.get_num_threads())
+print(*counts)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    cpus, *counts = map(int, out.split())
+    assert counts == [1024, 3, cpus, cpus]
+
+
+def test_an_axis_of_no_cells_drops_every_point():
+    # round(0.4 / 1.0) = 0 cells along x, as spconv counts them: every point drops.
+    points = np.random.default_rng(0).uniform(0, 0.4, (50, 4)).astype(np.float32)
+    voxels, coords, num = voxelize(points, (1.0, 1.0, 1.0), (0, 0, 0, 0.4, 10, 10), 5, 10)
+    assert voxels.shape == (0, 5, 4) and coords.shape == (0, 3) and num.shape == (0,)
+    assert (dynamic_voxelize(points, (1.0, 1.0, 1.0), (0, 0, 0, 0.4, 10, 10)) == -1).all()
 
 
 # --- real scan and spconv ---------------------------------------------------------------

@@ -7,6 +7,8 @@ outputs back with :func:`like`.
 
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Any
 
 import numpy as np
@@ -34,7 +36,7 @@ def as_array(
     themselves).
     """
     if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
+        value = host_tensor(value, name).numpy()
     try:
         arr = np.asarray(value)
     except Exception as exc:  # ragged lists and the like
@@ -47,7 +49,41 @@ def as_array(
         raise ValueError(f"{name}: expected at least {min_cols} columns, got shape {tuple(arr.shape)}")
     if cols is not None and (arr.ndim < 2 or arr.shape[1] != cols):
         raise ValueError(f"{name}: expected {cols} columns, got shape {tuple(arr.shape)}")
-    return np.ascontiguousarray(arr, dtype=dtype)
+    # (``np.ascontiguousarray`` would turn a 0-d array into a 1-d one.)
+    return np.asarray(arr, dtype=dtype, order="C")
+
+
+def host_tensor(value: torch.Tensor, name: str) -> torch.Tensor:
+    """``value`` detached and on the CPU; ``TypeError`` for a tensor without data (``meta``)."""
+    if value.device.type == "meta":
+        raise TypeError(f"{name}: a 'meta' tensor has no data to compute on")
+    return value.detach().cpu()
+
+
+#: The largest count an op accepts (the Rust core takes 64-bit sizes).
+MAX_COUNT = 2**63 - 1
+
+
+def as_count(value: Any, name: str, minimum: int, optional: bool = False) -> int | None:
+    """An integer in ``[minimum, MAX_COUNT]`` (``None`` passes through when ``optional``)."""
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name}: expected an integer, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value}")
+    if value > MAX_COUNT:
+        raise ValueError(f"{name}: expected an integer < 2**63, got {value}")
+    return int(value)
+
+
+def as_real(value: Any, name: str) -> float:
+    """A number that is not NaN, as a float (infinities pass)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name}: expected a number, got {type(value).__name__}")
+    if math.isnan(value):
+        raise ValueError(f"{name}: expected a number, got NaN")
+    return float(value)
 
 
 def like(result: np.ndarray, torch_out: bool, device: torch.device | str = "cpu"):

@@ -11,14 +11,12 @@ Every op gives bit-identical output for any :func:`set_num_threads` value.
 
 from __future__ import annotations
 
-import math
-import numbers
 from typing import Any
 
 import numpy as np
 
 from dgfusion import _core
-from dgfusion.ops._convert import as_array, device_of, is_torch, like
+from dgfusion.ops._convert import as_array, as_count, as_real, device_of, is_torch, like
 
 __all__ = [
     "boxes_iou_3d",
@@ -53,25 +51,6 @@ def _grid(voxel_size: Any, point_cloud_range: Any) -> tuple[list[float], list[fl
             f"point_cloud_range: expected (x_min, y_min, z_min, x_max, y_max, z_max) with min < max, got {rng}"
         )
     return size, rng
-
-
-def _count(value: Any, name: str, minimum: int, optional: bool = False) -> int | None:
-    """An integer ``>= minimum`` (``None`` passes through when ``optional``)."""
-    if value is None and optional:
-        return None
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name}: expected an integer, got {type(value).__name__}")
-    if value < minimum:
-        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value}")
-    return int(value)
-
-
-def _real(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name}: expected a number, got {type(value).__name__}")
-    if math.isnan(value):
-        raise ValueError(f"{name}: expected a number, got NaN")
-    return float(value)
 
 
 def _boxes(value: Any, name: str) -> np.ndarray:
@@ -121,8 +100,8 @@ def voxelize(
     torch_out, device = is_torch(points), device_of(points)
     pts = as_array(points, "points", ndim=2, min_cols=3)
     size, rng = _grid(voxel_size, point_cloud_range)
-    max_points = _count(max_points_per_voxel, "max_points_per_voxel", 1)
-    max_vox = _count(max_voxels, "max_voxels", 0)
+    max_points = as_count(max_points_per_voxel, "max_points_per_voxel", 1)
+    max_vox = as_count(max_voxels, "max_voxels", 0)
     voxels, coords, num_points = _core.voxelize(pts, size, rng, max_points, max_vox)
     return tuple(like(a, torch_out, device) for a in (voxels, coords, num_points))
 
@@ -210,9 +189,9 @@ def nms_bev(
     torch_out, device = is_torch(boxes, scores), device_of(boxes, scores)
     b = _boxes(boxes, "boxes")
     s = _scores(scores, b.shape[0], "boxes")
-    thr = _real(iou_threshold, "iou_threshold")
-    pre = _count(pre_max_size, "pre_max_size", 0, optional=True)
-    post = _count(post_max_size, "post_max_size", 0, optional=True)
+    thr = as_real(iou_threshold, "iou_threshold")
+    pre = as_count(pre_max_size, "pre_max_size", 0, optional=True)
+    post = as_count(post_max_size, "post_max_size", 0, optional=True)
     return like(_core.nms_bev(b, s, thr, pre, post), torch_out, device)
 
 
@@ -236,16 +215,19 @@ def circle_nms(centers: Any, scores: Any, min_distance: float, post_max_size: in
     torch_out, device = is_torch(centers, scores), device_of(centers, scores)
     c = as_array(centers, "centers", ndim=2, cols=2)
     s = _scores(scores, c.shape[0], "centers")
-    dist = _real(min_distance, "min_distance")
+    dist = as_real(min_distance, "min_distance")
     if dist < 0:
         raise ValueError(f"min_distance: expected a distance >= 0, got {dist}")
-    post = _count(post_max_size, "post_max_size", 0, optional=True)
+    post = as_count(post_max_size, "post_max_size", 0, optional=True)
     return like(_core.circle_nms(c, s, dist, post), torch_out, device)
 
 
 def set_num_threads(n: int) -> None:
-    """Sets the threads of the Rust kernels' own pool (``n >= 1``; independent of torch's)."""
-    _core.set_num_threads(_count(n, "n", 1))
+    """Sets the threads of the Rust kernels' own pool (``1 <= n <= 1024``; independent of torch's).
+
+    ``DGFUSION_NUM_THREADS`` gives the default; values above 1024 count as 1024.
+    """
+    _core.set_num_threads(as_count(n, "n", 1))
 
 
 def get_num_threads() -> int:

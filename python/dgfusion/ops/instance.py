@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from dgfusion import _core
-from dgfusion.ops._convert import as_array, device_of, is_torch, like
+from dgfusion.ops._convert import as_array, as_count, as_real, device_of, host_tensor, is_torch, like
 
 __all__ = ["HeatmapPeaks", "InstanceMatches", "bilinear_sample", "four_neighbour_scatter", "heatmap_peaks", "match_instances"]
 
@@ -65,13 +65,15 @@ def _ready(value: Any, dtype: type, ndim: int) -> bool:
 def _labels(value: Any, name: str) -> np.ndarray:
     if _ready(value, np.int64, 1) and value.size:
         return value
-    raw = value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
+    raw = host_tensor(value, name).numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
     if raw.size == 0:
         return np.zeros(0, dtype=np.int64)
     if raw.dtype.kind not in "iu":
         raise TypeError(f"{name}: expected integer class labels, got dtype {raw.dtype}")
     if raw.ndim != 1:
         raise ValueError(f"{name}: expected a 1-D array, got shape {tuple(raw.shape)}")
+    if raw.dtype.kind == "u" and raw.max() > np.iinfo(np.int64).max:
+        raise ValueError(f"{name}: labels must be below 2**63, got {raw.max()}")
     return np.ascontiguousarray(raw, dtype=np.int64)
 
 
@@ -118,8 +120,7 @@ def match_instances(
     """
     torch_out = is_torch(lidar_boxes, camera_boxes, lidar_features, camera_features, lidar_labels, camera_labels)
     device = device_of(lidar_boxes, camera_boxes, lidar_features, camera_features, lidar_labels, camera_labels)
-    if isinstance(iou_threshold, bool) or not isinstance(iou_threshold, numbers.Real) or math.isnan(iou_threshold):
-        raise ValueError(f"iou_threshold: expected a number, got {iou_threshold!r}")
+    iou_threshold = as_real(iou_threshold, "iou_threshold")
     eip, eip_iou, c_hip, c_sim, l_hip, l_sim = _core.match_instances(
         _rows(lidar_boxes, "lidar_boxes", min_cols=7),
         _rows(camera_boxes, "camera_boxes", min_cols=7),
@@ -127,7 +128,7 @@ def match_instances(
         _rows(camera_features, "camera_features"),
         _labels(lidar_labels, "lidar_labels"),
         _labels(camera_labels, "camera_labels"),
-        float(iou_threshold),
+        iou_threshold,
         _grouping(grouping),
     )
     out = (like(a, torch_out, device) for a in (eip, eip_iou, c_hip, c_sim, l_hip, l_sim))
@@ -184,19 +185,25 @@ def heatmap_peaks(
         raise ValueError(f"heat: expected a (..., C, H, W) map, got shape {tuple(arr.shape)}")
     if arr.ndim == 2:
         arr = arr[None]
-    for name, value in (("kernel", kernel), ("k", k)):
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
-            raise ValueError(f"{name}: expected a non-negative integer, got {value!r}")
-    if isinstance(min_logit, bool) or not isinstance(min_logit, numbers.Real) or math.isnan(min_logit):
-        raise ValueError(f"min_logit: expected a number, got {min_logit!r}")
+    kernel, k, min_logit = as_count(kernel, "kernel", 0), as_count(k, "k", 0), as_real(min_logit, "min_logit")
     lead, (c, h, w) = arr.shape[:-3], arr.shape[-3:]
-    sizes = [1] * c if groups is None else [int(g) for g in groups]
-    if any(g < 1 for g in sizes) or sum(sizes) != c:
-        raise ValueError(f"groups: expected positive channel counts summing to {c} (the channels of heat), got {list(sizes)}")
-    kk = min(int(k), max(sizes, default=0) * h * w)
-    out = _core.heatmap_peaks(arr.reshape(-1, h, w), sizes * math.prod(lead), int(kernel), int(k), float(min_logit))
+    sizes = [1] * c if groups is None else _group_sizes(groups, c)
+    kk = min(k, max(sizes, default=0) * h * w)
+    out = _core.heatmap_peaks(arr.reshape(math.prod(lead) * c, h, w), sizes * math.prod(lead), kernel, k, min_logit)
     shaped = (like(a.reshape(*lead, len(sizes), kk), torch_out, device) for a in out)
     return HeatmapPeaks(*shaped)
+
+
+def _group_sizes(groups: Any, channels: int) -> list[int]:
+    """``groups`` as positive channel counts summing to ``channels``."""
+    if isinstance(groups, (str, bytes)) or not isinstance(groups, (Sequence, np.ndarray)):
+        raise TypeError(f"groups: expected a sequence of channel counts, got {type(groups).__name__}")
+    if not all(isinstance(g, numbers.Integral) and not isinstance(g, (bool, np.bool_)) for g in groups):
+        raise TypeError(f"groups: expected integer channel counts, got {list(groups)}")
+    sizes = [int(g) for g in groups]
+    if any(g < 1 for g in sizes) or sum(sizes) != channels:
+        raise ValueError(f"groups: expected positive channel counts summing to {channels} (the channels of heat), got {sizes}")
+    return sizes
 
 
 # --- key samples --------------------------------------------------------------------------
@@ -216,7 +223,7 @@ def bilinear_sample(bev: Array, rows: Array, cols: Array) -> Array:
     if isinstance(bev, torch.Tensor) and bev.dim() == 3 and not bev.is_contiguous() and bev.permute(1, 2, 0).is_contiguous():
         bev, channels_last = bev.permute(1, 2, 0), True  # (H, W, C) storage, read as it is
     b = as_array(bev, "bev", ndim=3)
-    r, c = as_array(rows, "rows", dtype=np.float64).reshape(-1), as_array(cols, "cols", dtype=np.float64).reshape(-1)
+    r, c = as_array(rows, "rows", dtype=np.float64, ndim=1), as_array(cols, "cols", dtype=np.float64, ndim=1)
     return like(_core.bilinear_sample(b, channels_last, r, c), torch_out, device)
 
 
@@ -363,11 +370,8 @@ def four_neighbour_scatter(bev: Array, rows: Array, cols: Array, features: Array
         fn = _core.four_neighbour_scatter_f64 if b.dtype == np.float64 else _core.four_neighbour_scatter_f32
         return fn(b, r, c, f, w)
     device = device_of(bev, rows, cols, features, weights)
-    tensors = [
-        v if isinstance(v, torch.Tensor) else torch.as_tensor(np.asarray(v), device=device)
-        for v in (bev, rows, cols, features, weights)
-    ]
-    b, r, c, f, w = tensors
+    names = ("bev", "rows", "cols", "features", "weights")
+    b, r, c, f, w = (_real_tensor(v, name, device) for v, name in zip((bev, rows, cols, features, weights), names))
     if not b.is_floating_point():
         raise TypeError(f"bev: expected a floating-point map, got dtype {b.dtype}")
     if r.numel() == 0 and f.numel() == 0 and w.numel() == 0 and b.ndim == 3:
@@ -375,3 +379,15 @@ def four_neighbour_scatter(bev: Array, rows: Array, cols: Array, features: Array
         f = f.reshape(0, b.shape[0])
     _check_scatter_shapes(b, r, c, f, w)
     return _scatter_op(b.contiguous(), r, c, f.to(b.dtype).contiguous(), w.to(b.dtype).contiguous())
+
+
+def _real_tensor(value: Any, name: str, device: torch.device) -> torch.Tensor:
+    """``value`` as a tensor of real numbers (numpy and lists moved to ``device``)."""
+    if not isinstance(value, torch.Tensor):
+        try:
+            value = torch.as_tensor(np.asarray(value), device=device)
+        except (TypeError, ValueError, RuntimeError) as exc:  # strings, objects, ragged lists
+            raise TypeError(f"{name}: cannot convert {type(value).__name__} to a tensor ({exc})") from None
+    if value.is_complex() or value.dtype == torch.bool:
+        raise TypeError(f"{name}: expected a real-valued tensor, got dtype {value.dtype}")
+    return value
