@@ -152,6 +152,22 @@ def test_checkpoint_errors_name_file_and_keys(trained, data_root, tmp_path, caps
     assert "latest.pth does not exist" in err
 
 
+def test_every_command_reports_user_errors_in_one_line(tmp_path, data_root, capsys):
+    # Commands without their own checks (make-dataset, create-infos, compare) and OS
+    # errors (an output path that is a file) go through the same one-line handler.
+    err = _fails(["make-dataset", str(tmp_path / "d"), "--scenes", "0", "--quiet"], capsys)
+    assert err.startswith("dgfusion make-dataset: error: ") and "scenes" in err and err.count("\n") == 1
+    err = _fails(["create-infos", "--data-root", str(tmp_path / "nope"), "--version", "v1.0-mini",
+                  "--out", str(tmp_path / "i.pkl")], capsys)  # fmt: skip
+    assert err.startswith("dgfusion create-infos: error: ") and "nope" in err
+    err = _fails(["compare", str(tmp_path / "run_a"), str(tmp_path / "run_b")], capsys)
+    assert err.startswith("dgfusion compare: error: ") and "run_a" in err
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    err = _fails(["train", "bevfusion_small", "--data-root", str(data_root), "--work-dir", str(a_file / "w"), *COMMON], capsys)
+    assert err.startswith("dgfusion train: error: ") and "a_file" in err
+
+
 def test_non_finite_loss_stops_the_command(data_root, tmp_path, capsys, monkeypatch):
     import dgfusion.models
 

@@ -3,6 +3,9 @@
 Each sub-command lives in the module of its pipeline stage, which exposes
 ``configure_parser(parser)`` and ``run(args) -> int``; modules are imported only
 when their command runs, so ``dgfusion --help`` stays fast.
+
+A user error (a bad value, a malformed table or config, a missing, unreadable or
+unwritable file, a non-finite loss) prints one line and exits with status 2.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from collections.abc import Callable
 
 # (command, module, one-line help)
 COMMANDS: tuple[tuple[str, str, str], ...] = (
@@ -45,7 +49,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    return int(importlib.import_module(args._module).run(args) or 0)
+    return run_cleanly(args.command, lambda: int(importlib.import_module(args._module).run(args) or 0))
+
+
+def run_cleanly(command: str, body: Callable[[], int]) -> int:
+    """Runs a command body; a user error is one line on stderr and exit status 2."""
+    import yaml
+
+    try:
+        return body()
+    except (ValueError, OSError, FloatingPointError, yaml.YAMLError) as exc:
+        message = " ".join(str(exc).split())  # one line, even for multi-line YAML errors
+        print(f"dgfusion {command}: error: {message}", file=sys.stderr)
+        return 2
 
 
 def _command_in(argv: list[str] | None) -> str | None:

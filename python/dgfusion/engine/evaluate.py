@@ -166,14 +166,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from dgfusion.config import load_config
-    from dgfusion.engine.train import run_cleanly
-
-    def go() -> int:
-        evaluate(
-            load_config(args.config), args.checkpoint, args.data_root, infos=args.infos, out_dir=args.out,
-            eval_set=args.eval_set, device=args.device, batch_size=args.batch_size, workers=args.workers,
-            progress=not args.no_progress, breakdown=args.breakdown,
-        )
-        return 0
-
-    return run_cleanly("evaluate", go)
+    evaluate(
+        load_config(args.config), args.checkpoint, args.data_root, infos=args.infos, out_dir=args.out,
+        eval_set=args.eval_set, device=args.device, batch_size=args.batch_size, workers=args.workers,
+        progress=not args.no_progress, breakdown=args.breakdown,
+    )
+    return 0

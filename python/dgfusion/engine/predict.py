@@ -118,21 +118,16 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from dgfusion.config import load_config
-    from dgfusion.engine.train import run_cleanly
-
-    def go() -> int:
-        tokens, dets = predict_with_tokens(
-            load_config(args.config), args.checkpoint, args.data_root, samples=args.samples, infos=args.infos,
-            split=args.split, device=args.device, score_threshold=args.score_threshold,
-        )
-        if args.out:
-            out = Path(args.out)
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(detections_to_json(tokens, dets)))
-            print(f"wrote boxes of {len(tokens)} samples to {out}")
-        else:
-            for token, det in zip(tokens, dets):
-                print(format_detections(token, det))
-        return 0
-
-    return run_cleanly("predict", go)
+    tokens, dets = predict_with_tokens(
+        load_config(args.config), args.checkpoint, args.data_root, samples=args.samples, infos=args.infos,
+        split=args.split, device=args.device, score_threshold=args.score_threshold,
+    )
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(detections_to_json(tokens, dets)))
+        print(f"wrote boxes of {len(tokens)} samples to {out}")
+    else:
+        for token, det in zip(tokens, dets):
+            print(format_detections(token, det))
+    return 0

@@ -473,26 +473,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from dgfusion.config import load_config
-
-    def go() -> int:
-        cfg = load_config(args.config)
-        result = train(
-            cfg, args.data_root, args.work_dir, infos=args.infos, resume=args.resume,
-            epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, device=args.device,
-            workers=args.workers, stop_at_step=args.stop_at_step, progress=not args.no_progress, split=args.split,
-        )
-        print(f"trained {result.step} steps; checkpoint: {result.checkpoint}")
-        return 0
-
-    return run_cleanly("train", go)
-
-
-def run_cleanly(command: str, body: Callable[[], int]) -> int:
-    """Runs a command body; a user error (bad config, missing file, non-finite loss) is one line and exit 2."""
-    import yaml
-
-    try:
-        return body()
-    except (ValueError, FileNotFoundError, FloatingPointError, yaml.YAMLError) as exc:
-        print(f"dgfusion {command}: error: {exc}", file=sys.stderr)
-        return 2
+    cfg = load_config(args.config)
+    result = train(
+        cfg, args.data_root, args.work_dir, infos=args.infos, resume=args.resume,
+        epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, device=args.device,
+        workers=args.workers, stop_at_step=args.stop_at_step, progress=not args.no_progress, split=args.split,
+    )
+    print(f"trained {result.step} steps; checkpoint: {result.checkpoint}")
+    return 0

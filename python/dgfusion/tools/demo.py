@@ -311,16 +311,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dgfusion.engine.train import run_cleanly
-
-    def go() -> int:
-        s = DemoSettings.quick() if args.quick else DemoSettings(
-            scenes=args.scenes, samples_per_scene=args.samples_per_scene, steps=args.steps, time_budget=args.time_budget)
-        s.progress = not args.no_progress
-        s.device = args.device
-        if s.steps < 1 or s.scenes < 2 or s.samples_per_scene < 1:
-            raise ValueError("demo: --steps and --samples-per-scene must be >= 1 and --scenes >= 2 (one is the val scene)")
-        run_demo(args.out, s)
-        return 0
-
-    return run_cleanly("demo", go)
+    s = DemoSettings.quick() if args.quick else DemoSettings(
+        scenes=args.scenes, samples_per_scene=args.samples_per_scene, steps=args.steps, time_budget=args.time_budget)
+    s.progress = not args.no_progress
+    s.device = args.device
+    if s.steps < 1 or s.scenes < 2 or s.samples_per_scene < 1:
+        raise ValueError("demo: --steps and --samples-per-scene must be >= 1 and --scenes >= 2 (one is the val scene)")
+    run_demo(args.out, s)
+    return 0

@@ -405,29 +405,24 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dgfusion.engine.train import run_cleanly
+    from dgfusion.config import load_config
 
-    def go() -> int:
-        from dgfusion.config import load_config
-
-        if args.device == "cuda" and not torch.cuda.is_available():
-            raise ValueError("profile: --device cuda but CUDA is not available")
-        if args.threads:
-            torch.set_num_threads(args.threads)
-        cfg = dgfusion_config(load_config(args.config))
-        if args.gamma is not None:
-            cfg.dgfusion.gamma = float(args.gamma)
-        with _dataset_for(cfg, args.data_root, args.infos, args.split) as dataset:
-            result = profile_pair(
-                cfg, dataset, device=args.device, checkpoint=args.checkpoint,
-                repeats=args.repeats, warmup=args.warmup, index=args.index,
-            )
-        print(to_markdown(result))
-        if args.out:
-            write_profile(result, args.out)
-        return 0
-
-    return run_cleanly("profile", go)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("profile: --device cuda but CUDA is not available")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = dgfusion_config(load_config(args.config))
+    if args.gamma is not None:
+        cfg.dgfusion.gamma = float(args.gamma)
+    with _dataset_for(cfg, args.data_root, args.infos, args.split) as dataset:
+        result = profile_pair(
+            cfg, dataset, device=args.device, checkpoint=args.checkpoint,
+            repeats=args.repeats, warmup=args.warmup, index=args.index,
+        )
+    print(to_markdown(result))
+    if args.out:
+        write_profile(result, args.out)
+    return 0
 
 
 @contextlib.contextmanager

@@ -296,27 +296,22 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dgfusion.engine.train import run_cleanly
-
-    def go() -> int:
-        out = Path(args.out)
-        written: list[Path] = []
-        if args.work_dir:
-            written.append(draw_curves(out / "curves.png", {Path(w).name: w for w in args.work_dir}))
-        if args.config:
-            if not args.data_root:
-                raise ValueError("visualize: --data-root is needed to draw a sample")
-            written += visualize_sample(
-                args.config, args.checkpoint, args.data_root, out, infos=args.infos, split=args.split,
-                index=args.index, score_threshold=args.score_threshold, device=args.device, gamma=args.gamma, eta=args.eta,
-            )
-        if not written:
-            raise ValueError("visualize: give CONFIG (and --data-root) for sample pictures, or --work-dir for curves")
-        for path in written:
-            print(path)
-        return 0
-
-    return run_cleanly("visualize", go)
+    out = Path(args.out)
+    written: list[Path] = []
+    if args.work_dir:
+        written.append(draw_curves(out / "curves.png", {Path(w).name: w for w in args.work_dir}))
+    if args.config:
+        if not args.data_root:
+            raise ValueError("visualize: --data-root is needed to draw a sample")
+        written += visualize_sample(
+            args.config, args.checkpoint, args.data_root, out, infos=args.infos, split=args.split,
+            index=args.index, score_threshold=args.score_threshold, device=args.device, gamma=args.gamma, eta=args.eta,
+        )
+    if not written:
+        raise ValueError("visualize: give CONFIG (and --data-root) for sample pictures, or --work-dir for curves")
+    for path in written:
+        print(path)
+    return 0
 
 
 def visualize_sample(
