@@ -167,7 +167,12 @@ def test_missing_and_broken_lidar_files(broken_root):
         _dataset(root, infos)[0]
     np.zeros(7, dtype=np.float32).tofile(root / "broken" / "short.pcd.bin")
     infos[0]["lidar_path"] = "broken/short.pcd.bin"
-    with pytest.raises(ValueError, match="short.pcd.bin holds 7 floats"):
+    with pytest.raises(ValueError, match="short.pcd.bin holds 28 bytes"):
+        _dataset(root, infos)[0]
+    # 1001 bytes: 50 whole points and a stray byte, which np.fromfile alone would drop.
+    (root / "broken" / "odd.pcd.bin").write_bytes(np.zeros(250, np.float32).tobytes() + b"\0")
+    infos[0]["lidar_path"] = "broken/odd.pcd.bin"
+    with pytest.raises(ValueError, match="odd.pcd.bin holds 1001 bytes"):
         _dataset(root, infos)[0]
 
 

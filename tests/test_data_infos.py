@@ -212,6 +212,43 @@ def test_non_positive_box_size_is_named(synthetic_root, tmp_path):
         create_infos(root, VERSION, "all")
 
 
+def _set(index, **fields):
+    return lambda rows: rows[index].update(fields)
+
+
+@pytest.mark.parametrize(
+    "table,edit,match",
+    [
+        ("sample", lambda rows: rows[1].pop("timestamp"), r"sample.json: record 1 \(token '\w+'\) has no field 'timestamp'"),
+        ("sample", _set(0, timestamp="abc"), r"sample.json: record 0 .*field 'timestamp' = 'abc': expected a finite number"),
+        ("sample", lambda rows: rows.__setitem__(0, 5), r"sample.json: record 0 is a int, expected an object"),
+        ("scene", lambda rows: rows.clear() or rows.append({"scene": "x"}), r"scene.json: record 0 \(no token\) has no field"),
+        ("sample_annotation", _set(3, rotation=[0, 0, 0, 0]), r"sample_annotation.json: record 3 .*zero quaternion"),
+        ("sample_annotation", _set(0, num_lidar_pts="many"), r"field 'num_lidar_pts' = 'many': expected an integer"),
+        ("ego_pose", _set(2, translation=[1.0, 2.0]), r"ego_pose.json: record 2 .*expected 3 finite numbers"),
+        ("calibrated_sensor", lambda rows: rows[0].pop("camera_intrinsic"), r"has no field 'camera_intrinsic'"),
+        ("calibrated_sensor", _set(0, camera_intrinsic=[[1, 0], [0, 1]]), r"expected a 3 x 3 matrix or \[\]"),
+    ],
+)
+def test_malformed_tables_name_file_record_and_field(synthetic_root, tmp_path, table, edit, match):
+    root = _copy_tables(synthetic_root, tmp_path)
+    _edit(root, table, edit)
+    with pytest.raises(ValueError, match=match):
+        create_infos(root, VERSION, "all")
+
+
+def test_a_table_that_is_not_a_list_or_not_json_is_named(synthetic_root, tmp_path):
+    root = _copy_tables(synthetic_root, tmp_path)
+    path = root / VERSION / "sample.json"
+    text = path.read_text()
+    path.write_text(text[: len(text) // 2])
+    with pytest.raises(ValueError, match=r"sample.json: not valid JSON"):
+        create_infos(root, VERSION, "all")
+    path.write_text(json.dumps({"token": "x"}))
+    with pytest.raises(ValueError, match=r"sample.json: expected a list of records, got a dict"):
+        create_infos(root, VERSION, "all")
+
+
 def test_missing_sensor_file_is_named(synthetic_root, tmp_path):
     root = _copy_tables(synthetic_root, tmp_path)
     _edit(root, "sample_data", lambda rows: next(r for r in rows if "CAM_BACK/" in r["filename"]).update(filename="samples/CAM_BACK/missing.jpg"))

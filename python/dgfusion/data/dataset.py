@@ -60,10 +60,12 @@ def read_scan(path: Path, where: str = "") -> np.ndarray:
     """A ``.pcd.bin`` file -> ``(N, 5)`` float32; errors name the file."""
     if not path.is_file():
         raise FileNotFoundError(f"LiDAR file {path} does not exist{where}")
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % POINT_DIM:
-        raise ValueError(f"LiDAR file {path} holds {raw.size} floats, not a multiple of {POINT_DIM} (truncated?){where}")
-    return raw.reshape(-1, POINT_DIM)
+    size = path.stat().st_size  # np.fromfile would drop a trailing partial float unseen
+    if size % (4 * POINT_DIM):
+        raise ValueError(
+            f"LiDAR file {path} holds {size} bytes, not a whole number of {POINT_DIM}-float points (truncated?){where}"
+        )
+    return np.fromfile(path, dtype=np.float32).reshape(-1, POINT_DIM)
 
 
 def remove_close(points: np.ndarray, radius: float) -> np.ndarray:

@@ -77,6 +77,7 @@ from typing import Any
 import numpy as np
 
 from dgfusion.conventions import CAMERA_NAMES, CLASS_NAMES, CLASS_TO_LABEL
+from dgfusion.data.tables import SCHEMA, check_records, check_table_files
 
 INFO_FORMAT = "dgfusion-infos"
 INFO_SCHEMA = 1
@@ -149,20 +150,24 @@ def _get(nusc, table: str, token: str, referrer: str) -> dict:
 
 
 def open_nuscenes(data_root: str | Path, version: str):
-    """``NuScenes(version, data_root)`` with clear errors for a missing or inconsistent root."""
+    """``NuScenes(version, data_root)`` with clear errors for a missing, malformed or inconsistent root."""
     from nuscenes.nuscenes import NuScenes
 
-    root = Path(data_root)
-    if not (root / version).is_dir():
-        raise FileNotFoundError(f"data_root: no table folder {root / version} (version {version!r})")
+    table_dir = Path(data_root) / version
+    if not table_dir.is_dir():
+        raise FileNotFoundError(f"data_root: no table folder {table_dir} (version {version!r})")
     try:
-        return NuScenes(version=version, dataroot=str(root), verbose=False)
-    except KeyError as exc:
-        raise ValueError(
-            f"nuScenes tables in {root / version} reference a token that does not exist: {exc.args[0]!r}"
-        ) from None
+        nusc = NuScenes(version=version, dataroot=str(data_root), verbose=False)
     except AssertionError as exc:  # the devkit asserts on missing table files
-        raise ValueError(f"nuScenes tables in {root / version}: {exc}") from None
+        raise ValueError(f"nuScenes tables in {table_dir}: {exc}") from None
+    except (KeyError, TypeError, AttributeError, IndexError, ValueError) as exc:
+        check_table_files(table_dir)  # names the malformed file, record and field, if one is
+        if isinstance(exc, KeyError):
+            raise ValueError(f"nuScenes tables in {table_dir} reference a token that does not exist: {exc.args[0]!r}") from None
+        raise ValueError(f"nuScenes tables in {table_dir} could not be read: {exc}") from None
+    for table in SCHEMA:
+        check_records(table, getattr(nusc, table), str(table_dir / f"{table}.json"))
+    return nusc
 
 
 def find_split_file(data_root: str | Path) -> Path | None:
