@@ -51,7 +51,7 @@ def train_and_eval(
     model = build_detector(cfg)
     dataset = build_dataset(cfg, data_root, train_records, split="train", training=True)
     tic = time.perf_counter()
-    result = fit(model, dataset, cfg, work, ctx=ctx, workers=cfg.data.num_workers, progress=True)
+    result = fit(model, dataset, cfg, work, overwrite=True, ctx=ctx, workers=cfg.data.num_workers, progress=True)
     train_s = time.perf_counter() - tic
     eval_ds = build_dataset(cfg, data_root, eval_records, split=eval_set, training=False)
     dets, metas = run_inference(model, eval_ds, ctx.device, progress=False)

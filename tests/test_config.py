@@ -55,3 +55,36 @@ def test_missing_config_file_is_named(tmp_path):
         load_config(tmp_path / "nope.yaml")
     with pytest.raises(ValueError, match="unknown name"):
         get_config("bevfusion_huge")
+
+
+@pytest.mark.parametrize("override, message", [
+    ({"camera": {"backbone": "resnet9000"}}, r"camera\.backbone: unknown timm backbone 'resnet9000'; closest: resnet"),
+    ({"fuser": {"out_channels": 0}}, r"fuser\.out_channels must be >= 1, got 0"),
+    ({"data": {"image_size": [0, 0]}}, r"data\.image_size must be >= 1, got \(0, 0\)"),
+    ({"head": {"nms_kernel_size": 0}}, r"head\.nms_kernel_size must be odd and >= 1 .*got 0"),
+    ({"head": {"nms_kernel_size": 2}}, r"head\.nms_kernel_size"),
+    ({"head": {"num_heads": 0}}, r"head\.num_heads must be >= 1"),
+    ({"lidar": {"pfn_channels": 0}}, r"lidar\.pfn_channels must be >= 1"),
+    ({"camera": {"feature_stride": 0}}, r"camera\.feature_stride must be >= 1"),
+    ({"backbone": {"num_filters": [0, 64]}}, r"backbone\.num_filters must be >= 1, got \(0, 64\)"),
+    ({"train": {"warmup_steps": -5}}, r"train\.warmup_steps must be >= 0, got -5"),
+    ({"train": {"batch_size": 0}}, r"train\.batch_size must be >= 1, got 0"),
+    ({"train": {"max_steps": 0}}, r"train\.max_steps must be >= 1, got 0"),
+    ({"data": {"num_workers": -1}}, r"data\.num_workers must be >= 0, got -1"),
+])  # fmt: skip
+def test_values_that_would_crash_the_model_are_named(override, message, tmp_path):
+    import yaml
+
+    path = tmp_path / "exp.yaml"
+    path.write_text(yaml.safe_dump({"base": "bevfusion_small", **override}))
+    with pytest.raises(ValueError, match=message):
+        load_config(path)
+
+
+def test_backbone_kwargs_that_do_not_fit_are_named():
+    from dgfusion.models.camera.backbone import ImageBackbone
+
+    with pytest.raises(ValueError, match=r"camera\.backbone_kwargs \{'foo': 1\} do not fit backbone 'resnet10t'"):
+        ImageBackbone("resnet10t", (2, 3, 4), (64, 176), kwargs={"foo": 1})
+    with pytest.raises(ValueError, match=r"camera\.out_indices \(9,\)"):
+        ImageBackbone("resnet10t", (9,), (64, 176))

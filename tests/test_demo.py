@@ -41,3 +41,10 @@ def test_quick_demo_writes_the_report(tmp_path, capsys):
     # The runs compare with the command the report suggests.
     assert main(["compare", str(out / "eval" / "bevfusion_small"), str(out / "eval" / "dgfusion_small")]) == 0
     assert "| mAP |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("budget", ["-5", "0", "nan"])
+def test_time_budget_must_be_positive(budget, tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--quick", "--time-budget", budget]) == 2
+    assert "--time-budget must be > 0" in capsys.readouterr().err
+    assert not (tmp_path / "demo").exists()

@@ -168,6 +168,38 @@ def test_every_command_reports_user_errors_in_one_line(tmp_path, data_root, caps
     assert err.startswith("dgfusion train: error: ") and "a_file" in err
 
 
+@pytest.mark.parametrize("option", [["--batch-size", "0"], ["--batch-size", "-1"], ["--epochs", "-1"], ["--max-steps", "0"],
+                                    ["--workers", "-1"], ["--stop-at-step", "0"], ["--stop-at-step", "-1"]])
+def test_train_counts_are_checked_first(option, data_root, tmp_path, capsys):
+    work = tmp_path / "w"
+    err = _fails(["train", "bevfusion_small", "--data-root", str(data_root), "--work-dir", str(work), *COMMON, *option], capsys)
+    assert f"{option[0]} must be >= " in err and f"got {option[1]}" in err
+    assert not work.exists()
+
+
+def test_train_refuses_a_work_dir_with_a_run(trained, data_root, capsys):
+    before = {p.name: p.stat().st_mtime_ns for p in trained.iterdir()}
+    err = _fails(["train", "bevfusion_small", "--data-root", str(data_root), "--work-dir", str(trained), *COMMON], capsys)
+    assert "already holds a run" in err and "--resume" in err and "--overwrite" in err
+    assert {p.name: p.stat().st_mtime_ns for p in trained.iterdir()} == before
+
+
+def test_inference_options_are_checked_first(trained, data_root, tmp_path, capsys, monkeypatch):
+    ckpt = str(trained / "latest.pth")
+    out = tmp_path / "eval"
+    err = _fails(["evaluate", "bevfusion_small", ckpt, "--data-root", str(data_root), "--batch-size", "0", "--out", str(out)], capsys)
+    assert "--batch-size must be >= 1, got 0" in err
+    err = _fails(["evaluate", "bevfusion_small", ckpt, "--data-root", str(data_root), "--workers", "-1", "--out", str(out)], capsys)
+    assert "--workers must be >= 0, got -1" in err
+    assert not out.exists()
+    for value in ("nan", "-1", "2"):
+        err = _fails(["predict", "bevfusion_small", ckpt, "--data-root", str(data_root), "--score-threshold", value], capsys)
+        assert "--score-threshold must be in [0, 1]" in err
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    err = _fails(["predict", "bevfusion_small", ckpt, "--data-root", str(data_root), "--device", "cuda"], capsys)
+    assert "CUDA is not available" in err
+
+
 def test_non_finite_loss_stops_the_command(data_root, tmp_path, capsys, monkeypatch):
     import dgfusion.models
 

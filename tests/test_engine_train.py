@@ -71,6 +71,36 @@ def test_checkpoints_latest_pointer_and_logs(tmp_path):
     assert ckpt["config_name"] == "toy" and ckpt["epoch"] == 2 and ckpt["epoch_step"] == 0
 
 
+def test_a_work_dir_with_a_run_needs_resume_or_overwrite(tmp_path):
+    _run(tmp_path, stop_at_step=3)
+    (tmp_path / "notes.txt").write_text("mine")
+    before = (tmp_path / "log.jsonl").read_text()
+    with pytest.raises(ValueError, match=r"already holds a run \(step_3\.pth, latest\.pth, log\.jsonl\); pass --resume"):
+        _run(tmp_path)
+    assert (tmp_path / "log.jsonl").read_text() == before  # refused before writing anything
+    with pytest.raises(ValueError, match="give one of them"):
+        _run(tmp_path, resume=True, overwrite=True)
+    _, result = _run(tmp_path, overwrite=True)
+    assert result.step == 8
+    names = {p.name for p in tmp_path.iterdir()}
+    assert names == {"epoch_1.pth", "epoch_2.pth", "latest.pth", "config.yaml", "log.jsonl", "tensorboard", "notes.txt"}
+    steps = [json.loads(line)["step"] for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert steps[0] == 1 and len(steps) == 8 + 2  # one run: 8 step records and 2 epoch records
+    assert len(list((tmp_path / "tensorboard").iterdir())) == 1
+
+
+def test_an_empty_log_of_a_failed_start_is_no_run(tmp_path):
+    (tmp_path / "log.jsonl").write_text("")
+    assert _run(tmp_path, stop_at_step=1)[1].step == 1
+
+
+@pytest.mark.parametrize("stop", [0, -1])
+def test_stop_at_step_below_one_is_refused(tmp_path, stop):
+    with pytest.raises(ValueError, match=f"--stop-at-step must be >= 1, got {stop}"):
+        _run(tmp_path, stop_at_step=stop)
+    assert not tmp_path.joinpath("log.jsonl").exists()
+
+
 def test_non_finite_loss_stops_without_writing_nan_weights(tmp_path):
     torch.manual_seed(0)
     model = ToyDetector(nan_at_call=6)  # step 6, in epoch 2

@@ -117,3 +117,26 @@ def test_checkpoint_of_either_model_loads_into_both(tmp_path):
     bad = save_checkpoint({"model": {"head.nonsense": torch.zeros(1)}}, tmp_path / "bad.pth")
     with pytest.raises(ValueError, match="does not match"):
         _build_pair(dg_cfg, base_cfg, bad)
+
+
+def test_index_outside_the_dataset_is_named():
+    cfg = _tiny_config()
+    for index in (1, -1):
+        with pytest.raises(ValueError, match=rf"--index {index} out of range \(the dataset has 1 samples\)"):
+            profile_pair(cfg, [_sample(cfg)], index=index)
+
+
+@pytest.mark.parametrize("option, message", [(["--threads", "-2"], "--threads must be >= 1"), (["--threads", "0"], "--threads"),
+                                             (["--gamma", "-1"], "gamma"), (["--gamma", "nan"], "gamma"),
+                                             (["--device", "cuda"], "CUDA is not available")])
+def test_command_options_are_checked_first(option, message, capsys, monkeypatch):
+    """Each fails before the (synthetic) dataset is made or a model is built."""
+    from dgfusion.cli import main
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    threads = torch.get_num_threads()
+    assert main(["profile", "dgfusion_small", *option]) == 2
+    captured = capsys.readouterr()
+    assert message in captured.err and "Traceback" not in captured.err
+    assert "synthetic dataset" not in captured.out
+    assert torch.get_num_threads() == threads

@@ -139,7 +139,7 @@ def tiny_root(tmp_path_factory):
 
 def test_sample_pictures_with_overridden_dgfusion_thresholds(tiny_root, tmp_path, monkeypatch):
     """``--gamma``/``--eta`` reach the model: eta 0 pairs every LiDAR instance (IoU >= 0 always
-    holds), eta above 1 pairs none (IoU <= 1); the baseline has no thresholds to override."""
+    holds), eta 1 pairs none (only identical boxes reach IoU 1); the baseline has no thresholds to override."""
     import dgfusion.tools.visualize as visualize
     from dgfusion.cli import main
 
@@ -147,7 +147,7 @@ def test_sample_pictures_with_overridden_dgfusion_thresholds(tiny_root, tmp_path
     real = visualize.draw_pairs
     monkeypatch.setattr(visualize, "draw_pairs", lambda path, matches, *a: drawn.append(matches) or real(path, matches, *a))
     torch.manual_seed(0)
-    for eta in ("0", "1.01"):
+    for eta in ("0", "1"):
         out = tmp_path / f"eta{eta}"
         args = ["visualize", "dgfusion_small", "--data-root", str(tiny_root), "--gamma", "0", "--eta", eta, "--out", str(out)]
         assert main(args) == 0
@@ -155,3 +155,26 @@ def test_sample_pictures_with_overridden_dgfusion_thresholds(tiny_root, tmp_path
     assert len(drawn[0].lidar_scores) > 0 and len(drawn[0].eip) > 0
     assert len(drawn[1].eip) == len(drawn[1].c_hip) == len(drawn[1].l_hip) == 0
     assert main(["visualize", "bevfusion_small", "--data-root", str(tiny_root), "--eta", "0.3", "--out", str(tmp_path)]) == 2
+
+
+def test_log_lines_that_are_not_records_are_named(tmp_path):
+    log = tmp_path / "log.jsonl"
+    good = json.dumps({"kind": "step", "step": 1, "loss": 1.0})
+    for bad in ("[1, 2]", '"text"', json.dumps({"kind": "step", "step": 2}), json.dumps({"step": 2, "loss": 1, "losses": 3})):
+        log.write_text(f"{good}\n{bad}\n")
+        with pytest.raises(ValueError, match=r"log\.jsonl line 2 "):
+            read_log(log)
+
+
+@pytest.mark.parametrize("option", [["--score-threshold", "nan"], ["--score-threshold", "-1"], ["--score-threshold", "2"],
+                                    ["--gamma", "-0.1"], ["--eta", "1.5"], ["--index", "99"], ["--index", "-1"],
+                                    ["--device", "cuda"]])
+def test_sample_options_out_of_range_are_one_line(option, tiny_root, tmp_path, capsys, monkeypatch):
+    from dgfusion.cli import main
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    rc = main(["visualize", "dgfusion_small", "--data-root", str(tiny_root), "--out", str(tmp_path), *option])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    assert option[0].lstrip("-") in err or "CUDA is not available" in err
+    assert not list(tmp_path.glob("*.png"))

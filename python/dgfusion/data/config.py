@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from dgfusion.checks import fields_at_least
+
 
 @dataclass
 class VoxelConfig:
@@ -57,3 +59,7 @@ class DataConfig:
     num_workers: int = 4
     close_radius: float = 1.0
     use_valid_flag: bool = True
+
+    def __post_init__(self) -> None:
+        fields_at_least(self, "data", ("num_sweeps", "image_size"))
+        fields_at_least(self, "data", ("num_workers",), low=0)

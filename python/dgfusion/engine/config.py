@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from dgfusion.checks import at_least, fields_at_least
+
 
 @dataclass
 class TrainConfig:
@@ -25,3 +27,8 @@ class TrainConfig:
     max_steps: int | None = None  # caps the run (and the schedule) at this many optimiser steps
     # DDP: None = True for DGFusion (its modules see no input when a batch has no EIP).
     find_unused_parameters: bool | None = None
+
+    def __post_init__(self) -> None:
+        fields_at_least(self, "train", ("epochs", "batch_size"))
+        fields_at_least(self, "train", ("warmup_steps",), low=0)
+        at_least("config: train.max_steps", self.max_steps, 1)

@@ -68,6 +68,12 @@ def select_tokens(records: Sequence[dict[str, Any]], tokens: Sequence[str]) -> l
     return [by_token[t] for t in tokens]
 
 
+def check_index(index: int, dataset, where: str = "the dataset") -> None:
+    """``--index`` must name a sample of ``dataset`` (``where``, e.g. ``"split 'val'"``); no negative indices."""
+    if not 0 <= index < len(dataset):
+        raise ValueError(f"--index {index} out of range ({where} has {len(dataset)} samples)")
+
+
 def build_dataset(
     cfg: DetectorConfig,
     data_root: str | Path,

@@ -118,17 +118,20 @@ def evaluate(
     The devkit evaluates exactly the samples of the infos (the whole split unless
     ``infos`` selects fewer). ``out_dir`` defaults to ``<checkpoint dir>/eval_<checkpoint name>``.
     """
+    from dgfusion.checks import at_least
     from dgfusion.engine.data import build_dataset
     from dgfusion.engine.distributed import resolve_device
     from dgfusion.evaluation.nuscenes import export_results, find_version, format_metrics, load_nusc, run_detection_eval, write_results
 
+    at_least("--batch-size", batch_size, 1)
+    at_least("--workers", workers, 0)
+    dev = resolve_device(device)
     checkpoint = Path(checkpoint)
     out = Path(out_dir) if out_dir is not None else checkpoint.parent / f"eval_{checkpoint.stem}"
     model = load_detector(cfg, checkpoint)
     version = find_version(data_root)
     info_split, devkit_set = split_names(data_root, eval_set, version)
     dataset = build_dataset(cfg, data_root, infos, split=info_split, training=False, work_dir=out)
-    dev = resolve_device(device)
     detections, metas = run_inference(
         model, dataset, dev, batch_size=batch_size, workers=workers, progress=progress,
         amp_dtype=getattr(torch, cfg.train.amp_dtype) if cfg.train.amp else None,

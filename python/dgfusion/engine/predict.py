@@ -58,17 +58,21 @@ def predict_with_tokens(
     progress: bool = False,
 ) -> tuple[list[str], list[Detections]]:
     """:func:`predict`, also returning the sample tokens in order."""
+    from dgfusion.checks import at_least, in_range
     from dgfusion.engine.data import build_dataset, resolve_infos, select_tokens
     from dgfusion.engine.distributed import resolve_device
     from dgfusion.engine.evaluate import load_detector, run_inference
 
+    at_least("--batch-size", batch_size, 1)
+    in_range("--score-threshold", score_threshold, 0.0, 1.0)
+    dev = resolve_device(device)
     model = load_detector(cfg, checkpoint)
     split = split or ("all" if samples else "val")
     records = resolve_infos(data_root, infos, split, work_dir=None)
     if samples:
         records = select_tokens(records, list(samples))
     dataset = build_dataset(cfg, data_root, records, split=split, training=False)
-    detections, metas = run_inference(model, dataset, resolve_device(device), batch_size=batch_size, progress=progress)
+    detections, metas = run_inference(model, dataset, dev, batch_size=batch_size, progress=progress)
     kept = [_above(d, score_threshold) for d in detections]
     return [m["token"] for m in metas], kept
 
@@ -112,7 +116,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", help="split whose infos are searched when --infos is absent (default: all with --samples, else val)")
     parser.add_argument("--samples", nargs="+", metavar="TOKEN", help="sample tokens (default: the whole split)")
     parser.add_argument("--out", help="write the boxes as JSON here instead of printing them")
-    parser.add_argument("--score-threshold", type=float, default=0.0)
+    parser.add_argument("--score-threshold", type=float, default=0.0, help="keep boxes scoring at least this, in [0, 1] (default 0)")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
 
 

@@ -15,6 +15,10 @@ Work-dir layout::
     step_<s>.pth       checkpoint where a run stopped mid-epoch (max_steps / stop_at_step)
     latest.pth         symlink to the newest checkpoint; ``--resume`` starts there
 
+A work dir that already holds a run (a checkpoint or a non-empty log) is refused unless
+the run resumes (``--resume``) or replaces it (``--overwrite``: these files of the old
+run are deleted first, anything else in the folder stays), so logs never mix two runs.
+
 Resuming is exact: model (with its buffers), optimiser, scheduler, GradScaler, the
 per-rank RNG states, epoch, step and the position inside the epoch's sample order
 are restored, so N steps straight and N/2 + resume + N/2 give the same weights
@@ -29,6 +33,8 @@ import itertools
 import json
 import math
 import random
+import re
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -41,6 +47,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
+from dgfusion.checks import at_least
 from dgfusion.config import DetectorConfig, merge, save_config, to_dict
 from dgfusion.engine.config import TrainConfig
 from dgfusion.engine import checkpoint as ckpt_io
@@ -105,6 +112,7 @@ def fit(
     work_dir: str | Path,
     *,
     resume: bool | str | Path = False,
+    overwrite: bool = False,
     ctx: DistContext | None = None,
     workers: int = 0,
     stop_at_step: int | None = None,
@@ -114,7 +122,8 @@ def fit(
     """Trains ``model`` on ``dataset`` with ``cfg.train``; returns what was done.
 
     ``resume``: ``True`` continues from ``work_dir/latest.pth``; a path continues from
-    that checkpoint. ``stop_at_step`` ends the run early (with a checkpoint) without
+    that checkpoint. ``overwrite``: replace a run already in ``work_dir`` (see the module
+    docstring). ``stop_at_step`` ends the run early (with a checkpoint) without
     changing the schedule, e.g. to fit a time slot; ``--resume`` continues it.
     ``cfg.train.max_steps`` instead shortens the run and its schedule.
 
@@ -127,6 +136,10 @@ def fit(
     tc = cfg.train
     ctx = ctx or init_distributed(None)
     work_dir = Path(work_dir)
+    # every rank checks (they all stop alike); no rank writes before the DDP set-up below syncs them
+    _check_start(work_dir, resume, overwrite, stop_at_step)
+    if overwrite and ctx.is_main:
+        _remove_run(work_dir)
     device = ctx.device
     _seed_all(tc.seed + ctx.rank)
     model.to(device)
@@ -389,6 +402,46 @@ def _seed_worker(worker_id: int) -> None:
     random.seed(seed)
 
 
+# --------------------------------------------------------------------------- work dir
+
+_CHECKPOINT_NAME = re.compile(r"(epoch|step)_\d+\.pth")
+
+
+def _check_start(work_dir: str | Path, resume: bool | str | Path, overwrite: bool, stop_at_step: int | None) -> None:
+    """The checks of a run's start that need neither data nor model, so they fail before any work."""
+    at_least("--stop-at-step", stop_at_step, 1)
+    if resume and overwrite:
+        raise ValueError("--resume continues the run in the work dir and --overwrite replaces it: give one of them")
+    previous = _previous_run(Path(work_dir))
+    if previous and not (resume or overwrite):
+        raise ValueError(
+            f"--work-dir {work_dir} already holds a run ({', '.join(p.name for p in previous[:3])}); pass --resume "
+            "to continue it, --overwrite to replace it, or a new --work-dir"
+        )
+
+
+def _previous_run(work_dir: Path) -> list[Path]:
+    """The checkpoints and the (non-empty) log of an earlier run in ``work_dir``."""
+    if not work_dir.is_dir():
+        return []
+    found = sorted(p for p in work_dir.iterdir() if _CHECKPOINT_NAME.fullmatch(p.name))
+    latest, log = work_dir / ckpt_io.LATEST, work_dir / "log.jsonl"
+    if latest.is_symlink() or latest.exists():  # a dangling link counts too
+        found.append(latest)
+    if log.is_file() and log.stat().st_size:
+        found.append(log)
+    return found
+
+
+def _remove_run(work_dir: Path) -> None:
+    """Deletes what :func:`fit` writes (checkpoints, ``latest.pth``, log, TensorBoard events, ``config.yaml``);
+    cached info files and anything else stay."""
+    for path in _previous_run(work_dir) + [work_dir / "log.jsonl", work_dir / "config.yaml"]:
+        path.unlink(missing_ok=True)
+    if (work_dir / "tensorboard").is_dir():
+        shutil.rmtree(work_dir / "tensorboard")
+
+
 # --------------------------------------------------------------------------- building and CLI
 
 
@@ -399,6 +452,7 @@ def train(
     infos: str | Path | None = None,
     resume: bool | str | Path = False,
     *,
+    overwrite: bool = False,
     epochs: int | None = None,
     max_steps: int | None = None,
     batch_size: int | None = None,
@@ -411,11 +465,13 @@ def train(
     """Builds the detector of ``cfg`` and its training set from ``data_root``, and runs :func:`fit`.
 
     Overrides (``epochs``, ``max_steps``, ``batch_size``) replace the ``cfg.train``
-    values; ``workers`` replaces ``cfg.data.num_workers``.
+    values; ``workers`` replaces ``cfg.data.num_workers``. ``resume``, ``overwrite`` and
+    ``stop_at_step`` are those of :func:`fit`, checked before the data is read.
     """
     from dgfusion.engine.data import build_dataset
     from dgfusion.models import build_detector
 
+    _check_start(work_dir, resume, overwrite, stop_at_step)
     cfg = apply_overrides(cfg, epochs=epochs, max_steps=max_steps, batch_size=batch_size, workers=workers)
     ctx = init_distributed(device)
     try:
@@ -429,7 +485,7 @@ def train(
         _seed_all(cfg.train.seed)  # identical initial weights on every rank
         model = build_detector(cfg)
         return fit(
-            model, dataset, cfg, work_dir, resume=resume, ctx=ctx, workers=cfg.data.num_workers,
+            model, dataset, cfg, work_dir, resume=resume, overwrite=overwrite, ctx=ctx, workers=cfg.data.num_workers,
             stop_at_step=stop_at_step, progress=progress,
         )
     finally:
@@ -444,7 +500,10 @@ def apply_overrides(
     batch_size: int | None = None,
     workers: int | None = None,
 ) -> DetectorConfig:
-    """``cfg`` with the command-line overrides applied (checked like the config itself)."""
+    """``cfg`` with the command-line overrides applied (checked like the config itself, errors naming the option)."""
+    for option, value in (("--epochs", epochs), ("--max-steps", max_steps), ("--batch-size", batch_size)):
+        at_least(option, value, 1)
+    at_least("--workers", workers, 0)
     train_over = {k: v for k, v in (("epochs", epochs), ("max_steps", max_steps), ("batch_size", batch_size)) if v is not None}
     over: dict[str, Any] = {"train": train_over} if train_over else {}
     if workers is not None:
@@ -462,6 +521,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
         "--resume", nargs="?", const=True, default=False, metavar="CHECKPOINT",
         help="continue from WORK_DIR/latest.pth (or the given checkpoint)",
     )
+    parser.add_argument(
+        "--overwrite", action="store_true",
+        help="replace a run already in WORK_DIR: delete its checkpoints, log.jsonl, tensorboard/ and config.yaml "
+        "first (without it, or --resume, such a work dir is an error)",
+    )
     parser.add_argument("--epochs", type=int, help="override train.epochs")
     parser.add_argument("--max-steps", type=int, help="override train.max_steps (shortens the run and its schedule)")
     parser.add_argument("--stop-at-step", type=int, help="stop with a checkpoint after this step, schedule unchanged")
@@ -475,7 +539,7 @@ def run(args: argparse.Namespace) -> int:
     from dgfusion.config import load_config
     cfg = load_config(args.config)
     result = train(
-        cfg, args.data_root, args.work_dir, infos=args.infos, resume=args.resume,
+        cfg, args.data_root, args.work_dir, infos=args.infos, resume=args.resume, overwrite=args.overwrite,
         epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, device=args.device,
         workers=args.workers, stop_at_step=args.stop_at_step, progress=not args.no_progress, split=args.split,
     )

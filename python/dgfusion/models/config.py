@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from dgfusion.checks import fields_at_least
+
 
 @dataclass
 class LidarEncoderConfig:
@@ -38,6 +40,9 @@ class LidarEncoderConfig:
     # running statistics used in eval mode catch up within a few hundred steps.
     norm_momentum: float = 0.01
 
+    def __post_init__(self) -> None:
+        fields_at_least(self, "lidar", ("in_channels", "out_channels", "output_stride", "base_channels", "pfn_channels"))
+
 
 @dataclass
 class CameraEncoderConfig:
@@ -62,12 +67,32 @@ class CameraEncoderConfig:
     downsample: int = 2
     use_depth_hints: bool = False
 
+    def __post_init__(self) -> None:
+        fields_at_least(self, "camera", ("fpn_channels", "feature_stride", "out_channels", "downsample"))
+        fields_at_least(self, "camera", ("out_indices",), low=0)
+        check_backbone_name(self.backbone)
+
+
+def check_backbone_name(name: str) -> None:
+    """``camera.backbone`` must be a timm model; the error suggests the closest names."""
+    import timm  # the detector needs it anyway; imported here so that a typo fails at config load
+
+    if not timm.is_model(name):
+        import difflib
+
+        close = difflib.get_close_matches(name, timm.list_models(), n=5)
+        hint = f"; closest: {', '.join(close)}" if close else ""
+        raise ValueError(f"config: camera.backbone: unknown timm backbone {name!r}{hint}")
+
 
 @dataclass
 class FuserConfig:
     """ConvFuser: concat, 3x3 conv, BN, ReLU."""
 
     out_channels: int = 256
+
+    def __post_init__(self) -> None:
+        fields_at_least(self, "fuser", ("out_channels",))
 
 
 @dataclass
@@ -80,6 +105,10 @@ class BevBackboneConfig:
     upsample_strides: tuple[int, ...] = (1, 2)
     num_upsample_filters: tuple[int, ...] = (256, 256)
     norm_momentum: float = 0.01  # BatchNorm momentum, see LidarEncoderConfig.norm_momentum
+
+    def __post_init__(self) -> None:
+        fields_at_least(self, "backbone", ("layer_nums",), low=0)
+        fields_at_least(self, "backbone", ("layer_strides", "num_filters", "upsample_strides", "num_upsample_filters"))
 
 
 @dataclass
@@ -111,6 +140,11 @@ class HeadConfig:
     loss_cls_weight: float = 1.0
     loss_bbox_weight: float = 0.25
     loss_heatmap_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        fields_at_least(self, "head", ("hidden_channels", "num_heads", "ffn_channels", "head_conv"))
+        if self.nms_kernel_size < 1 or self.nms_kernel_size % 2 == 0:
+            raise ValueError(f"config: head.nms_kernel_size must be odd and >= 1 (1: no suppression), got {self.nms_kernel_size}")
 
 
 def lidar_bev_grid(cfg):

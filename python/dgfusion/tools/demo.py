@@ -317,5 +317,7 @@ def run(args: argparse.Namespace) -> int:
     s.device = args.device
     if s.steps < 1 or s.scenes < 2 or s.samples_per_scene < 1:
         raise ValueError("demo: --steps and --samples-per-scene must be >= 1 and --scenes >= 2 (one is the val scene)")
+    if not args.time_budget > 0:  # checked with --quick too, which ignores it
+        raise ValueError(f"demo: --time-budget must be > 0 seconds, got {args.time_budget}")
     run_demo(args.out, s)
     return 0

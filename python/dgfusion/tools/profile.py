@@ -306,8 +306,10 @@ def profile_pair(
     shared weights (encoders, fuser, backbone, head) into the other. ``models`` may pass already built (trained)
     ``{"dgfusion": ..., "baseline": ...}`` instead.
     """
+    from dgfusion.engine.data import check_index
     from dgfusion.structures import collate
 
+    check_index(index, dataset)
     dg_cfg, base_cfg = dgfusion_config(cfg), baseline_config(cfg)
     models = dict(models or {})
     if not models:
@@ -399,21 +401,25 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--infos", help="info file (default: found in or created from the data root)")
     parser.add_argument("--split", default="val", help="split of the profiled sample (default: val)")
     parser.add_argument("--index", type=int, default=0, help="sample index (default: 0)")
-    parser.add_argument("--gamma", type=float, help="override the proposal score threshold (0: full load when untrained)")
-    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--gamma", type=float, help="override the proposal score threshold, in [0, 1] (0: full load when untrained)")
+    parser.add_argument("--threads", type=int, help="torch CPU threads, >= 1 (default: torch's choice)")
     parser.add_argument("--out", help="also write profile.json and profile.md into this folder")
 
 
 def run(args: argparse.Namespace) -> int:
-    from dgfusion.config import load_config
+    import dataclasses
 
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("profile: --device cuda but CUDA is not available")
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    from dgfusion.checks import at_least
+    from dgfusion.config import load_config
+    from dgfusion.engine.distributed import resolve_device
+
+    resolve_device(args.device)
+    at_least("--threads", args.threads, 1)
     cfg = dgfusion_config(load_config(args.config))
     if args.gamma is not None:
-        cfg.dgfusion.gamma = float(args.gamma)
+        cfg.dgfusion = dataclasses.replace(cfg.dgfusion, gamma=float(args.gamma))  # checked like the config
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     with _dataset_for(cfg, args.data_root, args.infos, args.split) as dataset:
         result = profile_pair(
             cfg, dataset, device=args.device, checkpoint=args.checkpoint,

@@ -242,7 +242,11 @@ def read_log(log_path: str | Path) -> list[dict]:
             rec = json.loads(line)
         except json.JSONDecodeError:
             raise ValueError(f"visualize: {log_path} line {number} is not JSON") from None
+        if not isinstance(rec, dict):
+            raise ValueError(f"visualize: {log_path} line {number} is not a JSON object (a log record)")
         if rec.get("kind", "step") == "step" and "step" in rec:
+            if "loss" not in rec or not isinstance(rec.get("losses", {}), dict):
+                raise ValueError(f"visualize: {log_path} line {number} is a step record without 'loss' or with bad 'losses'")
             records.append(rec)
     return records
 
@@ -287,10 +291,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--infos", help="info file (default: found in or created from the data root)")
     parser.add_argument("--split", default="val", help="split to take the sample from (default: val)")
     parser.add_argument("--index", type=int, default=0, help="sample index in the split (default: 0)")
-    parser.add_argument("--score-threshold", type=float, default=0.3, help="hide predictions below this score")
+    parser.add_argument("--score-threshold", type=float, default=0.3, help="hide predictions below this score, in [0, 1]")
     parser.add_argument("--work-dir", action="append", default=[], help="draw the training curves of this work dir (repeatable)")
-    parser.add_argument("--gamma", type=float, help="DGFusion: override the proposal score threshold for the pictures")
-    parser.add_argument("--eta", type=float, help="DGFusion: override DIPM's stage-1 IoU threshold for the pictures")
+    parser.add_argument("--gamma", type=float, help="DGFusion: override the proposal score threshold (in [0, 1]) for the pictures")
+    parser.add_argument("--eta", type=float, help="DGFusion: override DIPM's stage-1 IoU threshold (in [0, 1]) for the pictures")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     parser.add_argument("--out", default="visualize_out", help="folder for the PNGs (default: visualize_out)")
 
@@ -339,23 +343,27 @@ def visualize_sample(
     yet confident or not yet well placed).
     """
     import copy
+    import dataclasses
 
+    from dgfusion.checks import in_range
     from dgfusion.config import DetectorConfig, load_config
-    from dgfusion.engine.data import build_dataset
+    from dgfusion.engine.data import build_dataset, check_index
+    from dgfusion.engine.distributed import resolve_device
 
+    in_range("--score-threshold", score_threshold, 0.0, 1.0)
+    dev = resolve_device(device)
     cfg = copy.deepcopy(config) if isinstance(config, DetectorConfig) else load_config(config)
     for name, value in (("gamma", gamma), ("eta", eta)):
         if value is None:
             continue
         if cfg.dgfusion is None:
             raise ValueError(f"visualize: {name} given but config {cfg.name!r} is not DGFusion")
-        setattr(cfg.dgfusion, name, float(value))
+        cfg.dgfusion = dataclasses.replace(cfg.dgfusion, **{name: float(value)})  # checked like the config
     dataset = build_dataset(cfg, data_root, infos, split=split, training=False)
-    if not 0 <= index < len(dataset):
-        raise ValueError(f"visualize: --index {index} out of range (split {split!r} has {len(dataset)} samples)")
+    check_index(index, dataset, f"split {split!r}")
     sample = dataset[index]
-    model = _load_model(cfg, checkpoint, device)
-    detections, bev_maps = run_with_bev_capture(model, sample, device)
+    model = _load_model(cfg, checkpoint, dev)
+    detections, bev_maps = run_with_bev_capture(model, sample, dev)
     out_dir = Path(out_dir)
     token = str(sample.meta.get("token", sample.meta.get("sample_token", index)))
     extent = tuple(cfg.voxel.point_cloud_range[i] for i in (0, 1, 3, 4))
@@ -375,7 +383,7 @@ def visualize_sample(
     return written
 
 
-def run_with_bev_capture(model, sample, device: str = "cpu"):
+def run_with_bev_capture(model, sample, device: str | torch.device = "cpu"):
     """Eval forward of one sample; returns its ``Detections`` and the ``(F_L, F_C)``
     of sample 0 as they enter ``model.fuse`` (after DGFusion's enhancement)."""
     from dgfusion.structures import collate
@@ -397,7 +405,7 @@ def run_with_bev_capture(model, sample, device: str = "cpu"):
     return detections, (captured.get("lidar"), captured.get("camera"))
 
 
-def _load_model(cfg, checkpoint, device: str):
+def _load_model(cfg, checkpoint, device: torch.device):
     from dgfusion.models import build_detector
 
     model = build_detector(cfg)

@@ -38,12 +38,21 @@ class ImageBackbone(nn.Module):
                 raise FileNotFoundError(f"camera.pretrained_path: no weights file at {pretrained_path!r}")
             # timm's local-file source: filters the classifier, adapts to features_only; never downloads.
             extra["pretrained_cfg_overlay"] = {"file": str(path)}
+        # timm passes unknown kwargs to the model's constructor (TypeError) and indexes its stages
+        # with out_indices (IndexError): both are config errors here.
         try:
             self.net = timm.create_model(name, pretrained=pretrained, features_only=True, out_indices=out_indices, **extra)
         except RuntimeError as exc:
             if pretrained:
                 raise ValueError(f"camera.pretrained_path: {pretrained_path!r} does not fit backbone {name!r}: {exc}") from exc
             raise
+        except TypeError as exc:
+            raise ValueError(f"camera.backbone_kwargs {kwargs or {}} do not fit backbone {name!r}: {exc}") from exc
+        except IndexError as exc:
+            raise ValueError(
+                f"camera.out_indices {tuple(out_indices)} or camera.backbone_kwargs {kwargs or {}} "
+                f"do not fit backbone {name!r}: {exc}"
+            ) from exc
         self.channels: list[int] = list(self.net.feature_info.channels())
         self.reductions: list[int] = list(self.net.feature_info.reduction())
         fmt = getattr(self.net, "output_fmt", "NCHW")
