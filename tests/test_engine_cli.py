@@ -140,6 +140,13 @@ def test_data_root_without_infos_names_the_path(tmp_path, capsys):
     err = _fails(["train", "bevfusion_small", "--data-root", str(empty), "--infos", str(tmp_path / "x.pkl"),
                   "--work-dir", str(tmp_path / "w"), *COMMON], capsys)  # fmt: skip
     assert "x.pkl does not exist" in err
+    err = _fails(["train", "bevfusion_small", "--data-root", str(empty), "--infos", str(empty),
+                  "--work-dir", str(tmp_path / "w"), *COMMON], capsys)  # fmt: skip
+    assert f"--infos: info file {empty} is a folder, not a file" in err
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    err = _fails(["train", "bevfusion_small", "--data-root", str(a_file), "--work-dir", str(tmp_path / "w"), *COMMON], capsys)
+    assert f"--data-root: {a_file} is a file, not a folder" in err
 
 
 def test_checkpoint_errors_name_file_and_keys(trained, data_root, tmp_path, capsys):
@@ -147,6 +154,8 @@ def test_checkpoint_errors_name_file_and_keys(trained, data_root, tmp_path, caps
     assert "config 'bevfusion_small'" in err and "'dgfusion_small'" in err and "missing keys: " in err
     err = _fails(["evaluate", "bevfusion_small", str(tmp_path / "none.pth"), "--data-root", str(data_root)], capsys)
     assert "none.pth does not exist" in err
+    err = _fails(["evaluate", "bevfusion_small", str(tmp_path), "--data-root", str(data_root)], capsys)
+    assert f"checkpoint {tmp_path} is a folder, not a file" in err
     err = _fails(["train", "bevfusion_small", "--data-root", str(data_root), "--work-dir", str(tmp_path / "fresh"),
                   "--resume", *COMMON], capsys)  # fmt: skip
     assert "latest.pth does not exist" in err

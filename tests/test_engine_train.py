@@ -137,8 +137,11 @@ def test_missing_checkpoints_are_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="latest.pth"):
         _run(tmp_path, resume=True)
     (tmp_path / "junk.pth").write_text("not a checkpoint")
-    with pytest.raises(ValueError, match="junk.pth could not be read"):
+    with pytest.raises(ValueError, match=r"junk.pth could not be read \(\w+Error: "):  # the cause's type, even when its text is bare
         ckpt_io.load_checkpoint(tmp_path / "junk.pth")
+    (tmp_path / "empty.pth").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"empty.pth could not be read \(\w+Error"):
+        ckpt_io.load_checkpoint(tmp_path / "empty.pth")
 
 
 def test_atomic_save_leaves_old_file_on_failure(tmp_path):

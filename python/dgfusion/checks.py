@@ -6,6 +6,7 @@ The comparisons are written so that NaN fails them. ``None`` passes: an option n
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Iterable
 
 
@@ -29,3 +30,19 @@ def fields_at_least(config: Any, section: str, names: Iterable[str], low: int = 
         values = value if isinstance(value, (tuple, list)) else (value,)
         if not all(v >= low for v in values):
             raise ValueError(f"config: {section}.{name} must be >= {low}, got {value}")
+
+
+def require_file(path: str | Path, what: str) -> Path:
+    """``path`` when it is a file; else ``FileNotFoundError`` saying whether it is absent or a folder."""
+    return _require(Path(path), what, Path.is_file, "a folder, not a file")
+
+
+def require_dir(path: str | Path, what: str) -> Path:
+    """``path`` when it is a folder; else ``FileNotFoundError`` saying whether it is absent or a file."""
+    return _require(Path(path), what, Path.is_dir, "a file, not a folder")
+
+
+def _require(path: Path, what: str, ok, other: str) -> Path:
+    if ok(path):
+        return path
+    raise FileNotFoundError(f"{what} {path} {'is ' + other if path.exists() else 'does not exist'}")

@@ -26,6 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from dgfusion.checks import require_file
 from dgfusion.conventions import CAMERA_NAMES, CLASS_TO_LABEL
 from dgfusion.data.infos import lidar_to_image, pose_matrix, validate_record, wrap_angle
 
@@ -45,9 +46,7 @@ BoxOrder = Literal["auto", "lwh", "legacy"]
 
 def read_pickle(path: str | Path) -> Any:
     """Unpickles ``path``; ``FileNotFoundError`` / ``ValueError`` naming the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"info file {path} does not exist")
+    path = require_file(path, "info file")
     try:
         with path.open("rb") as f:
             return pickle.load(f)

@@ -24,6 +24,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from dgfusion.checks import require_file
+
 FORMAT = 1
 LATEST = "latest.pth"
 
@@ -81,13 +83,11 @@ def update_latest(work_dir: str | Path, checkpoint: str | Path) -> Path:
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Reads a checkpoint; a missing or unreadable file is an error naming it."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    path = require_file(path, "checkpoint")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises several types for a corrupt or foreign file
-        raise ValueError(f"checkpoint {path} could not be read: {exc}") from exc
+        raise ValueError(f"checkpoint {path} could not be read ({type(exc).__name__}: {exc})") from exc
     if not isinstance(ckpt, dict) or "model" not in ckpt:
         raise ValueError(f"checkpoint {path} is not a dgfusion checkpoint (no 'model' entry)")
     return ckpt

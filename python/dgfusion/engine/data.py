@@ -15,6 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Sequence
 
+from dgfusion.checks import require_dir, require_file
 from dgfusion.config import DetectorConfig
 
 
@@ -37,12 +38,8 @@ def resolve_infos(
     from dgfusion.evaluation.nuscenes import find_version
 
     if infos is not None:
-        if not Path(infos).is_file():
-            raise FileNotFoundError(f"--infos: info file {infos} does not exist")
-        return load_infos(infos)
-    root = Path(data_root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"--data-root: {root} does not exist")
+        return load_infos(require_file(infos, "--infos: info file"))
+    root = require_dir(data_root, "--data-root:")
     candidates = info_candidates(root, split, work_dir)
     for path in candidates:
         if path.is_file():
