@@ -48,3 +48,17 @@ def test_time_budget_must_be_positive(budget, tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path / "demo"), "--quick", "--time-budget", budget]) == 2
     assert "--time-budget must be > 0" in capsys.readouterr().err
     assert not (tmp_path / "demo").exists()
+
+
+def test_sizes_given_with_quick_are_kept():
+    import argparse
+
+    from dgfusion.tools.demo import DemoSettings, configure_parser, settings_from
+
+    parser = argparse.ArgumentParser()
+    configure_parser(parser)
+    quick, full = DemoSettings.quick(), DemoSettings()
+    s = settings_from(parser.parse_args(["--quick", "--scenes", "3"]))
+    assert (s.scenes, s.steps, s.samples_per_scene) == (3, quick.steps, quick.samples_per_scene)
+    s = settings_from(parser.parse_args(["--steps", "7", "--time-budget", "60"]))
+    assert (s.steps, s.scenes, s.time_budget) == (7, full.scenes, 60.0)

@@ -22,7 +22,7 @@ import argparse
 import json
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -297,12 +297,12 @@ def _write_report(out: Path, s: DemoSettings, infos: dict, trained: dict, evals:
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    d = DemoSettings()
+    d, q = DemoSettings(), DemoSettings.quick()
+    sizes = (("--steps", "training steps per model", "steps"), ("--scenes", "synthetic scenes", "scenes"),
+             ("--samples-per-scene", "keyframes per scene", "samples_per_scene"))  # fmt: skip
     parser.add_argument("--out", default="demo_out", help="output folder (default: demo_out)")
-    parser.add_argument("--steps", type=int, default=d.steps, help=f"training steps per model (default {d.steps})")
-    parser.add_argument("--scenes", type=int, default=d.scenes, help=f"synthetic scenes (default {d.scenes})")
-    parser.add_argument("--samples-per-scene", type=int, default=d.samples_per_scene,
-                        help=f"keyframes per scene (default {d.samples_per_scene})")
+    for flag, text, name in sizes:  # None: the default of the run's size (full or --quick)
+        parser.add_argument(flag, type=int, help=f"{text} (default {getattr(d, name)}, {getattr(q, name)} with --quick)")
     parser.add_argument("--time-budget", type=float, default=d.time_budget,
                         help=f"seconds for the whole demo; training stops early to fit (default {d.time_budget:.0f})")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device for training and inference (default cpu)")
@@ -310,14 +310,18 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars (stage lines stay)")
 
 
-def run(args: argparse.Namespace) -> int:
-    s = DemoSettings.quick() if args.quick else DemoSettings(
-        scenes=args.scenes, samples_per_scene=args.samples_per_scene, steps=args.steps, time_budget=args.time_budget)
-    s.progress = not args.no_progress
-    s.device = args.device
+def settings_from(args: argparse.Namespace) -> DemoSettings:
+    """The run's settings: the full or ``--quick`` sizes, with the sizes given on the command line."""
+    if not args.time_budget > 0:
+        raise ValueError(f"demo: --time-budget must be > 0 seconds, got {args.time_budget}")
+    base = DemoSettings.quick() if args.quick else DemoSettings(time_budget=args.time_budget)
+    sizes = {k: getattr(args, k) for k in ("steps", "scenes", "samples_per_scene") if getattr(args, k) is not None}
+    s = replace(base, **sizes, progress=not args.no_progress, device=args.device)
     if s.steps < 1 or s.scenes < 2 or s.samples_per_scene < 1:
         raise ValueError("demo: --steps and --samples-per-scene must be >= 1 and --scenes >= 2 (one is the val scene)")
-    if not args.time_budget > 0:  # checked with --quick too, which ignores it
-        raise ValueError(f"demo: --time-budget must be > 0 seconds, got {args.time_budget}")
-    run_demo(args.out, s)
+    return s
+
+
+def run(args: argparse.Namespace) -> int:
+    run_demo(args.out, settings_from(args))
     return 0
