@@ -170,6 +170,31 @@ def test_historical_max_is_in_checkpoints():
     assert math.isclose(float(fresh.cos_loss.historical_max), 0.25)
 
 
+def test_the_model_keeps_its_own_copy_of_the_config():
+    # An ablation script edits one config between builds: earlier models must not change.
+    cfg = dgfusion_small()
+    first = build_detector(cfg)
+    cfg.dgfusion.use_pgie, cfg.dgfusion.loss_weights = False, (1.0, 0.0, 0.0, 0.0)
+    second = build_detector(cfg)
+    assert first.dg.use_pgie and first.dg.loss_weights == dgfusion_small().dgfusion.loss_weights
+    assert not second.dg.use_pgie and not hasattr(second, "pgie")
+
+
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("key_samples", "vertices", "dgfusion.key_samples: expected one of"),
+        ("grouping", "cbg", "dgfusion.grouping: expected one of"),
+        ("grouping", (-1,) * 10, "10 group ids >= 0"),
+        ("grouping", (0, 1), "10 group ids >= 0"),
+        ("loss_weights", (1.0, 0.0, 0.0), "expected 4 values"),
+    ],
+)
+def test_configs_built_in_python_are_checked_like_yaml(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(dgfusion_small().dgfusion, **{field: value})
+
+
 def test_config_without_dgfusion_is_rejected():
     with pytest.raises(ValueError, match="cfg.dgfusion"):
         DGFusion(bevfusion_small())

@@ -16,6 +16,8 @@ brings every stage back to stride 1), so ``bev_grid`` is the grid of ``F_L``,
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import nn
 
@@ -35,7 +37,8 @@ class BEVFusion(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         check_detector_config(cfg)
-        self.cfg = cfg
+        # A copy: the model must not change when the caller edits cfg for the next ablation.
+        self.cfg = cfg = copy.deepcopy(cfg)
         self.bev_grid: BevGrid = lidar_bev_grid(cfg)
         self.lidar_encoder = build_lidar_encoder(cfg.lidar, cfg.voxel.point_cloud_range, cfg.voxel.voxel_size)
         self.camera_encoder = CameraEncoder(cfg.camera, tuple(cfg.data.image_size))

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, get_args
 
 from dgfusion.conventions import CLASS_NAMES
 
@@ -16,6 +16,11 @@ CENTERPOINT_TASKS: tuple[tuple[str, ...], ...] = (
     ("motorcycle", "bicycle"),
     ("pedestrian", "traffic_cone"),
 )
+
+
+GroupingStrategy = Literal["collision", "cbgs", "none"]  # strategies (a), (b), (c)
+KeySampleStrategy = Literal["center", "center_midpoints", "center_vertices", "center_vertices_midpoints"]
+GROUPINGS, KEY_SAMPLES = get_args(GroupingStrategy), get_args(KeySampleStrategy)
 
 
 @dataclass
@@ -44,8 +49,8 @@ class DGFusionConfig:
     use_igpe: bool = True
     gamma: float = 0.7  # proposal score threshold
     eta: float = 0.7  # EIP IoU threshold
-    grouping: Literal["collision", "cbgs", "none"] | tuple[int, ...] = "cbgs"  # strategies (a), (b), (c)
-    key_samples: Literal["center", "center_midpoints", "center_vertices", "center_vertices_midpoints"] = "center_midpoints"
+    grouping: GroupingStrategy | tuple[int, ...] = "cbgs"
+    key_samples: KeySampleStrategy = "center_midpoints"
     loss_weights: tuple[float, float, float, float] = (0.99, 1.0e-4, 1.0e-4, 1.0e-2)
     fuse_context_map: bool = False
     proposal_tasks: tuple[tuple[str, ...], ...] = CENTERPOINT_TASKS
@@ -64,8 +69,9 @@ class DGFusionConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"dgfusion.{name}: expected a value in [0, 1], got {value}")
-        if isinstance(self.grouping, (tuple, list)) and len(self.grouping) != 10:
-            raise ValueError(f"dgfusion.grouping: an explicit list needs 10 group ids, got {len(self.grouping)}")
+        self._check_choices()
+        if len(self.loss_weights) != 4:
+            raise ValueError(f"dgfusion.loss_weights: expected 4 values (lambda_1 .. lambda_4), got {self.loss_weights}")
         if len(self.code_weights) != 10:
             raise ValueError(f"dgfusion.code_weights: expected 10 values, got {len(self.code_weights)}")
         if any(w < 0 for w in self.loss_weights):
@@ -79,3 +85,15 @@ class DGFusionConfig:
         unknown = [name for task in self.proposal_tasks for name in task if name not in CLASS_NAMES]
         if unknown or not self.proposal_tasks:
             raise ValueError(f"dgfusion.proposal_tasks: expected groups of {CLASS_NAMES}, got unknown {unknown}")
+
+    def _check_choices(self) -> None:
+        """The string choices and explicit group ids, checked here too for configs built in Python."""
+        if self.key_samples not in KEY_SAMPLES:
+            raise ValueError(f"dgfusion.key_samples: expected one of {list(KEY_SAMPLES)}, got {self.key_samples!r}")
+        if isinstance(self.grouping, str):
+            if self.grouping not in GROUPINGS:
+                raise ValueError(f"dgfusion.grouping: expected one of {list(GROUPINGS)} or 10 group ids, got {self.grouping!r}")
+            return
+        ids = tuple(self.grouping)
+        if len(ids) != 10 or not all(isinstance(g, int) and not isinstance(g, bool) and g >= 0 for g in ids):
+            raise ValueError(f"dgfusion.grouping: an explicit list needs 10 group ids >= 0, got {ids}")

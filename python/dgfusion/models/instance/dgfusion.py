@@ -37,7 +37,7 @@ class DGFusion(BEVFusion):
         if cfg.dgfusion is None:
             raise ValueError("DGFusion: cfg.dgfusion is None (that config describes a BEVFusion detector)")
         super().__init__(cfg)
-        self.dg = cfg.dgfusion
+        self.dg = self.cfg.dgfusion  # the model's own copy
         self.last_matches: list[SampleMatches] = []
         if not self.dg.use_instance_match:
             return
