@@ -249,6 +249,43 @@ def test_a_table_that_is_not_a_list_or_not_json_is_named(synthetic_root, tmp_pat
         create_infos(root, VERSION, "all")
 
 
+def _nan_first_sweep(r, field):
+    r["sweeps"][0][field] = np.full_like(np.asarray(r["sweeps"][0][field], dtype=np.float64), np.nan)
+
+
+@pytest.mark.parametrize(
+    "edit,match",
+    [
+        (lambda r: _nan_first_sweep(r, "time_lag"), r"sweeps\[0\]: time_lag must be a finite number"),
+        (lambda r: r["sweeps"][0].update(time_lag=-0.05), r"sweeps\[0\]: time_lag -0.05 is negative"),
+        (lambda r: _nan_first_sweep(r, "sensor2lidar"), r"sweeps\[0\]: sensor2lidar has non-finite values"),
+        (lambda r: r["sweeps"][0].pop("path"), r"sweeps\[0\]: expected a dict with a 'path'"),
+        (lambda r: r.update(sweeps=None), r"sweeps must be a list"),
+        (lambda r: r.update(cams=None), r"cams must be a dict"),
+        (lambda r: r["cams"]["CAM_FRONT"].pop("intrinsics"), r"cams\['CAM_FRONT'\]: .*missing \['intrinsics'\]"),
+        (lambda r: r["cams"]["CAM_FRONT"].update(camera2lidar=np.zeros((4, 4))), r"camera2lidar has a singular rotation"),
+        (lambda r: r["cams"]["CAM_FRONT"].update(intrinsics=np.eye(2)), r"intrinsics must be a 3x3 matrix"),
+        (lambda r: r.update(ego2global=np.full((4, 4), np.inf)), r"ego2global has non-finite values"),
+        (lambda r: r["gt_boxes"].__setitem__((0, 7), np.nan), r"box 0 has a non-finite velocity"),
+        (lambda r: r["gt_labels"].__setitem__(0, 10), r"gt_labels must be integers in -1..9"),
+        (lambda r: r.update(visibility=3), r"visibility has no entries for \d+ boxes"),
+        (lambda r: r.update(timestamp=float("nan")), r"timestamp must be a finite number"),
+    ],
+)
+def test_record_checks_name_the_field(nusc_and_infos, edit, match):
+    import copy
+
+    from dgfusion.data.infos import validate_record
+
+    record = copy.deepcopy(next(r for r in nusc_and_infos[1] if r["sweeps"] and len(r["gt_boxes"])))
+    validate_record(record)  # the unedited record passes
+    edit(record)
+    with pytest.raises(ValueError, match=match):
+        validate_record(record, "infos[0]")
+    with pytest.raises(ValueError, match=r"infos\[0\]: expected a dict record, got a int"):
+        validate_record(3, "infos[0]")
+
+
 def test_missing_sensor_file_is_named(synthetic_root, tmp_path):
     root = _copy_tables(synthetic_root, tmp_path)
     _edit(root, "sample_data", lambda rows: next(r for r in rows if "CAM_BACK/" in r["filename"]).update(filename="samples/CAM_BACK/missing.jpg"))

@@ -183,6 +183,38 @@ def test_bad_info_files(tmp_path, demo):
         read_mmdet3d_infos(bad)
 
 
+@pytest.mark.parametrize(
+    "edit,match",
+    [
+        (lambda r: r["instances"][2].pop("bbox_3d"), r"data_list\[0\]: missing field 'bbox_3d'"),
+        (lambda r: r["instances"][2].update(bbox_3d=[1.0] * 6), r"data_list\[0\]: instances' bbox_3d is not an array"),
+        (lambda r: r["instances"][2].update(velocity=[1.5]), r"data_list\[0\]: velocities are not an \(69, 2\) array"),
+        (lambda r: r["images"]["CAM_FRONT"].update(lidar2cam=np.zeros((4, 4))), r"CAM_FRONT'\]\.lidar2cam has a singular rotation"),
+        (lambda r: r["images"]["CAM_FRONT"].pop("cam2img"), r"data_list\[0\]: missing field 'cam2img'"),
+        (lambda r: r.update(instances=None), r"data_list\[0\]: malformed record \(TypeError"),
+    ],
+)
+def test_malformed_v1x_records_are_named(tmp_path, demo, edit, match):
+    _, raw, _ = demo
+    raw = pickle.loads(pickle.dumps(raw))
+    edit(raw["data_list"][0])
+    bad = tmp_path / "bad.pkl"
+    bad.write_bytes(pickle.dumps(raw))
+    with pytest.raises(ValueError, match=match):
+        read_mmdet3d_infos(bad)
+
+
+def test_legacy_velocities_of_the_wrong_shape_are_refused(tmp_path, parse_files):
+    # A transposed (2, M) array used to be reshaped into (M, 2), scrambling the values.
+    with (parse_files[0] / "legacy_v0.x" / "nus_info.pkl").open("rb") as f:
+        raw = pickle.load(f)
+    raw["infos"][0]["gt_velocity"] = np.asarray(raw["infos"][0]["gt_velocity"]).T.copy()
+    path = tmp_path / "legacy.pkl"
+    path.write_bytes(pickle.dumps(raw))
+    with pytest.raises(ValueError, match=r"infos\[0\]: velocities have shape \(2, \d+\), expected \(\d+, 2\)"):
+        read_legacy_infos(path)
+
+
 def test_legacy_missing_field_names_it(tmp_path, parse_files):
     with (parse_files[0] / "legacy_v0.x" / "nus_info.pkl").open("rb") as f:
         raw = pickle.load(f)

@@ -287,7 +287,7 @@ def _broken(openpcdet, edit):
         (lambda i: i[1].__setitem__("gt_boxes", i[1]["gt_boxes"][:, :7]), r"list\[1\]: gt_boxes has shape \(\d+, 7\), expected \(N, 9\)"),
         (lambda i: i[0].__setitem__("gt_names", i[0]["gt_names"][:-1]), r"list\[0\]: (\d+) gt_boxes for (?!\1)\d+ gt_names"),
         (lambda i: i[0].__setitem__("num_lidar_pts", i[0]["num_lidar_pts"][:-1]), r"list\[0\].*num_lidar_pts has"),
-        (lambda i: i[0].__setitem__("car_from_global", np.eye(3)), r"list\[0\]: car_from_global must be a finite 4x4"),
+        (lambda i: i[0].__setitem__("car_from_global", np.eye(3)), r"list\[0\]: car_from_global must be a 4x4 matrix"),
         (lambda i: i[1]["sweeps"][3].__setitem__("transform_matrix", np.eye(3)), r"list\[1\]: sweeps\[3\].transform_matrix"),
         (lambda i: i[0]["gt_boxes"].__setitem__((2, 4), 0.0), r"list\[0\].*box 2 has a non-positive"),
         (lambda i: i.append("not a dict"), r"list\[2\]: expected a dict, got a str"),

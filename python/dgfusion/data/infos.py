@@ -374,23 +374,103 @@ def _annotation_fields(nusc, anns: list[dict], global2lidar: np.ndarray) -> dict
 # ----------------------------------------------------------------------------- files
 
 
-def validate_record(record: dict, where: str = "info record") -> None:
-    """Checks one record's keys and per-box array lengths and sizes; ``ValueError`` naming the sample."""
+PER_BOX_KEYS = ("gt_labels", "gt_names", "num_lidar_pts", "num_radar_pts", "valid_flag", "visibility", "attributes",
+                "instance_tokens", "ann_tokens", "hardness", "velocity_valid")  # fmt: skip
+
+
+def validate_record(record: Any, where: str = "info record") -> None:
+    """Checks one record against the schema above; ``ValueError`` naming the sample and field.
+
+    Poses and calibrations must be finite (rotations invertible), sweep time lags finite
+    and ``>= 0``, boxes finite with positive sizes, labels in ``-1 .. 9``: a bad value is
+    refused where it is read, not found later as NaN points or a missing sweep.
+    """
+    if not isinstance(record, dict):
+        raise ValueError(f"{where}: expected a dict record, got a {type(record).__name__}")
     missing = [k for k in RECORD_KEYS if k not in record]
     if missing:
         raise ValueError(f"{where}: missing fields {missing}")
     where = f"{where} (sample {record['token']})"
+    for key in ("token", "lidar_path"):
+        if not isinstance(record[key], str):
+            raise ValueError(f"{where}: {key} must be a string, got {record[key]!r}")
+    _finite_number(record["timestamp"], f"{where}: timestamp")
+    for key in ("lidar2ego", "ego2global"):
+        check_matrix(record[key], (4, 4), f"{where}: {key}", rigid=True)
+    if not isinstance(record["sweeps"], list):
+        raise ValueError(f"{where}: sweeps must be a list, got a {type(record['sweeps']).__name__}")
+    for i, sweep in enumerate(record["sweeps"]):
+        _check_sweep(sweep, f"{where}: sweeps[{i}]")
+    if not isinstance(record["cams"], dict):
+        raise ValueError(f"{where}: cams must be a dict, got a {type(record['cams']).__name__}")
+    for name, cam in record["cams"].items():
+        _check_camera(cam, f"{where}: cams[{name!r}]")
+    _check_boxes(record, where)
+
+
+def check_matrix(value: Any, shape: tuple[int, int], what: str, rigid: bool = False) -> np.ndarray:
+    """``value`` as a finite float64 array of ``shape``; ``rigid``: its rotation block is invertible."""
+    try:
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a {shape[0]}x{shape[1]} matrix of numbers, got {value!r}") from None
+    if m.shape != shape:
+        raise ValueError(f"{what} must be a {shape[0]}x{shape[1]} matrix, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"{what} has non-finite values")
+    if rigid and abs(np.linalg.det(m[:3, :3])) < 1e-6:
+        raise ValueError(f"{what} has a singular rotation (determinant {np.linalg.det(m[:3, :3]):.3g})")
+    return m
+
+
+def _finite_number(value: Any, what: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not np.isfinite(value):
+        raise ValueError(f"{what} must be a finite number, got {value!r}")
+
+
+def _check_sweep(sweep: Any, where: str) -> None:
+    if not isinstance(sweep, dict) or not isinstance(sweep.get("path"), str):
+        raise ValueError(f"{where}: expected a dict with a 'path' string, got {sweep!r:.80}")
+    if "sensor2lidar" not in sweep or "time_lag" not in sweep:
+        raise ValueError(f"{where}: missing field {'sensor2lidar' if 'sensor2lidar' not in sweep else 'time_lag'!r}")
+    check_matrix(sweep["sensor2lidar"], (4, 4), f"{where}: sensor2lidar", rigid=True)
+    _finite_number(sweep["time_lag"], f"{where}: time_lag")
+    if sweep["time_lag"] < 0:
+        raise ValueError(f"{where}: time_lag {sweep['time_lag']} is negative (a sweep after its keyframe)")
+
+
+def _check_camera(cam: Any, where: str) -> None:
+    fields = ("path", "intrinsics", "camera2lidar", "lidar2image")
+    if not isinstance(cam, dict) or any(f not in cam for f in fields):
+        lacks = [f for f in fields if not isinstance(cam, dict) or f not in cam]
+        raise ValueError(f"{where}: expected a dict with {list(fields)}, missing {lacks}")
+    if not isinstance(cam["path"], str):
+        raise ValueError(f"{where}: path must be a string, got {cam['path']!r}")
+    check_matrix(cam["intrinsics"], (3, 3), f"{where}: intrinsics", rigid=True)
+    check_matrix(cam["camera2lidar"], (4, 4), f"{where}: camera2lidar", rigid=True)
+    check_matrix(cam["lidar2image"], (4, 4), f"{where}: lidar2image")
+
+
+def _check_boxes(record: dict, where: str) -> None:
     boxes = np.asarray(record["gt_boxes"])
     if boxes.ndim != 2 or boxes.shape[1] != 9:
         raise ValueError(f"{where}: gt_boxes has shape {boxes.shape}, expected (M, 9)")
     m = boxes.shape[0]
-    for key in ("gt_labels", "gt_names", "num_lidar_pts", "num_radar_pts", "valid_flag", "visibility", "attributes",
-                "instance_tokens", "ann_tokens", "hardness", "velocity_valid"):  # fmt: skip
-        if len(record[key]) != m:
-            raise ValueError(f"{where}: {key} has {len(record[key])} entries for {m} boxes")
+    for key in PER_BOX_KEYS:
+        n = len(record[key]) if hasattr(record[key], "__len__") else None
+        if n != m:
+            raise ValueError(f"{where}: {key} has {n if n is not None else 'no'} entries for {m} boxes")
     bad = np.flatnonzero(~np.all(np.isfinite(boxes[:, :7]), axis=1) | np.any(boxes[:, 3:6] <= 0, axis=1))
     if bad.size:
         raise ValueError(f"{where}: box {int(bad[0])} has a non-positive or non-finite size or centre: {boxes[bad[0], :7]}")
+    bad = np.flatnonzero(~np.all(np.isfinite(boxes[:, 7:9]), axis=1))
+    if bad.size:
+        raise ValueError(
+            f"{where}: box {int(bad[0])} has a non-finite velocity {boxes[bad[0], 7:9]} (store an unknown one as 0 with velocity_valid False)"
+        )
+    labels = np.asarray(record["gt_labels"])
+    if m and (labels.dtype.kind not in "iu" or labels.min() < -1 or labels.max() >= len(CLASS_NAMES)):
+        raise ValueError(f"{where}: gt_labels must be integers in -1..{len(CLASS_NAMES) - 1}, got {labels[:10].tolist()}")
 
 
 def save_infos(infos: list[dict], out_path: str | Path, metadata: dict | None = None) -> Path:

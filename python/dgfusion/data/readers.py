@@ -28,7 +28,7 @@ import numpy as np
 
 from dgfusion.checks import require_file
 from dgfusion.conventions import CAMERA_NAMES, CLASS_TO_LABEL
-from dgfusion.data.infos import lidar_to_image, pose_matrix, validate_record, wrap_angle
+from dgfusion.data.infos import check_matrix, lidar_to_image, pose_matrix, validate_record, wrap_angle
 
 # mmdetection3d's NuScenesDataset class order (label index -> name) when a file has no metainfo.
 MMDET3D_NUSCENES_CLASSES = (
@@ -100,10 +100,30 @@ def relative_path(path: str, prefix: str | None = None) -> str:
     return str(PurePosixPath(*parts)) if parts else ""
 
 
-def _velocity(values, m: int) -> tuple[np.ndarray, np.ndarray]:
-    v = np.asarray(values, dtype=np.float64).reshape(m, -1)[:, :2] if m else np.zeros((0, 2))
+def _velocity(values, m: int, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(M, 2)`` velocities (non-finite ones as 0) and whether each is known."""
+    try:
+        v = np.asarray(values, dtype=np.float64) if m else np.zeros((0, 2))
+    except (TypeError, ValueError):  # ragged rows, strings
+        raise ValueError(f"{where}: velocities are not an ({m}, 2) array of numbers") from None
+    if v.ndim != 2 or v.shape[0] != m or v.shape[1] < 2:
+        raise ValueError(f"{where}: velocities have shape {v.shape}, expected ({m}, 2)")
+    v = v[:, :2]
     valid = np.all(np.isfinite(v), axis=1)
     return np.where(valid[:, None], v, 0.0), valid
+
+
+def _box_rows(value, where: str, field: str, cols: int, exact: bool = True) -> np.ndarray:
+    """``value`` as ``(N, cols)`` float64 (``exact=False``: at least ``cols`` columns, the first kept)."""
+    try:
+        boxes = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):  # ragged rows, strings
+        raise ValueError(f"{where}: {field} is not an array of numbers") from None
+    if boxes.size == 0:
+        return boxes.reshape(0, cols)
+    if boxes.ndim != 2 or boxes.shape[1] < cols or (exact and boxes.shape[1] != cols):
+        raise ValueError(f"{where}: {field} has shape {boxes.shape}, expected (N, {cols}{'' if exact else '+'})")
+    return boxes[:, :cols]
 
 
 def _finish(record: dict, boxes7: np.ndarray, velocity: np.ndarray, velocity_valid: np.ndarray, where: str) -> dict:
@@ -169,10 +189,8 @@ def read_mmdet3d_infos(
         raise ValueError(f"info file {path}: not an mmdetection3d v1.x file (no 'data_list' list)")
     prefix = data_prefix or {}
     id_to_name = _mmdet3d_classes(content.get("metainfo", {}) or {})
-    raw = content["data_list"]
-    all_boxes = [
-        np.asarray([inst["bbox_3d"][:7] for inst in r.get("instances", [])], dtype=np.float64).reshape(-1, 7) for r in raw
-    ]
+    raw, where = content["data_list"], f"info file {path}, data_list"
+    all_boxes = _read_each(raw, where, _mmdet3d_boxes)
     order = box_order
     if order == "auto":
         names = [id_to_name.get(_label_of(inst), "") for r in raw for inst in r.get("instances", [])]
@@ -190,70 +208,78 @@ def read_mmdet3d_infos(
             "cam2ego disagrees with them); using camera2lidar = [R^T | -t]",
             stacklevel=2,
         )
-    records = []
-    for i, (r, boxes7) in enumerate(zip(raw, all_boxes)):
-        where = f"info file {path}, data_list[{i}]"
-        lidar = r.get("lidar_points", {})
-        if "lidar_path" not in lidar:
-            raise ValueError(f"{where}: no lidar_points.lidar_path")
-        key_time = float(r.get("timestamp", 0.0))
-        lidar2ego = np.asarray(lidar.get("lidar2ego", np.eye(4)), dtype=np.float64)
-        ego2global = np.asarray(r.get("ego2global", np.eye(4)), dtype=np.float64)
-        sweeps = [
-            {
-                "path": relative_path(sw["lidar_points"]["lidar_path"], prefix.get("sweeps")),
-                "sensor2lidar": _sweep_to_lidar(sw, lidar2ego, ego2global, where),
-                "time_lag": key_time - float(sw["timestamp"]),
-            }
-            for sw in r.get("lidar_sweeps", []) or []
-        ]
-        cams = {}
-        for name in CAMERA_NAMES:
-            cam = (r.get("images") or {}).get(name)
-            if not cam or cam.get("img_path") is None:
-                continue
-            intrinsics = np.asarray(cam["cam2img"], dtype=np.float64)[:3, :3]
-            lidar2cam = np.asarray(cam["lidar2cam"], dtype=np.float64)
-            camera2lidar = np.linalg.inv(lidar2cam)
-            if lidar2cam_fixed:
-                camera2lidar[:3, 3] = -lidar2cam[:3, 3]
-            cams[name] = {
-                "path": relative_path(cam["img_path"], prefix.get(name)),
-                "intrinsics": intrinsics,
-                "camera2lidar": camera2lidar,
-                "lidar2image": lidar_to_image(intrinsics, camera2lidar),
-                "timestamp": float(cam.get("timestamp", key_time)),
-                "sample_data_token": cam.get("sample_data_token", ""),
-            }
-        instances = r.get("instances", [])
-        m = len(instances)
-        labels, names = _labels_to_ours([_label_of(inst) for inst in instances], id_to_name)
-        velocity, velocity_valid = _velocity([inst.get("velocity", [np.nan, np.nan]) for inst in instances], m)
-        num_lidar = np.array([inst.get("num_lidar_pts", -1) for inst in instances], dtype=np.int64)
-        num_radar = np.array([inst.get("num_radar_pts", -1) for inst in instances], dtype=np.int64)
-        record = {
-            "token": r.get("token", ""),
-            "scene_name": r.get("scene_name", ""),
-            "timestamp": key_time,
-            "lidar_token": r.get("lidar_points", {}).get("sample_data_token", ""),
-            "lidar_path": relative_path(lidar["lidar_path"], prefix.get("pts")),
-            "lidar2ego": lidar2ego,
-            "ego2global": ego2global,
-            "sweeps": sweeps,
-            "cams": cams,
-            "gt_labels": labels,
-            "gt_names": names,
-            "num_lidar_pts": num_lidar,
-            "num_radar_pts": num_radar,
-            "valid_flag": np.array(
-                [inst.get("bbox_3d_isvalid", n_l + n_r > 0) for inst, n_l, n_r in zip(instances, num_lidar, num_radar)],
-                dtype=bool,
-            ),
+    boxes_of = iter(legacy_to_boxes(b) if order == "legacy" else b for b in all_boxes)
+    parse = lambda r, here: _mmdet3d_record(r, here, next(boxes_of), id_to_name, prefix, lidar2cam_fixed)  # noqa: E731
+    return _read_each(raw, where, parse)
+
+
+def _mmdet3d_boxes(r: dict, where: str) -> np.ndarray:
+    """``(N, 7)`` ``bbox_3d`` rows of a v1.x record's instances."""
+    return _box_rows([inst["bbox_3d"] for inst in r.get("instances", [])], where, "instances' bbox_3d", 7, exact=False)
+
+
+def _mmdet3d_record(
+    r: dict, where: str, boxes7: np.ndarray, id_to_name: dict[int, str], prefix: dict[str, str], lidar2cam_fixed: bool
+) -> dict:
+    lidar = r.get("lidar_points", {})
+    if "lidar_path" not in lidar:
+        raise ValueError(f"{where}: no lidar_points.lidar_path")
+    key_time = float(r.get("timestamp", 0.0))
+    lidar2ego = check_matrix(lidar.get("lidar2ego", np.eye(4)), (4, 4), f"{where}: lidar_points.lidar2ego", rigid=True)
+    ego2global = check_matrix(r.get("ego2global", np.eye(4)), (4, 4), f"{where}: ego2global", rigid=True)
+    sweeps = [
+        {
+            "path": relative_path(sw["lidar_points"]["lidar_path"], prefix.get("sweeps")),
+            "sensor2lidar": _sweep_to_lidar(sw, lidar2ego, ego2global, f"{where}: lidar_sweeps[{j}]"),
+            "time_lag": key_time - float(sw["timestamp"]),
         }
-        if order == "legacy":
-            boxes7 = legacy_to_boxes(boxes7)
-        records.append(_finish(record, boxes7, velocity, velocity_valid, where))
-    return records
+        for j, sw in enumerate(r.get("lidar_sweeps", []) or [])
+    ]
+    cams = {}
+    for name in CAMERA_NAMES:
+        cam = (r.get("images") or {}).get(name)
+        if not cam or cam.get("img_path") is None:
+            continue
+        here = f"{where}: images[{name!r}]"
+        intrinsics = check_matrix(np.asarray(cam["cam2img"], dtype=np.float64)[:3, :3], (3, 3), f"{here}.cam2img")
+        lidar2cam = check_matrix(cam["lidar2cam"], (4, 4), f"{here}.lidar2cam", rigid=True)
+        camera2lidar = np.linalg.inv(lidar2cam)
+        if lidar2cam_fixed:
+            camera2lidar[:3, 3] = -lidar2cam[:3, 3]
+        cams[name] = {
+            "path": relative_path(cam["img_path"], prefix.get(name)),
+            "intrinsics": intrinsics,
+            "camera2lidar": camera2lidar,
+            "lidar2image": lidar_to_image(intrinsics, camera2lidar),
+            "timestamp": float(cam.get("timestamp", key_time)),
+            "sample_data_token": cam.get("sample_data_token", ""),
+        }
+    instances = r.get("instances", [])
+    m = len(instances)
+    labels, names = _labels_to_ours([_label_of(inst) for inst in instances], id_to_name)
+    velocity, velocity_valid = _velocity([inst.get("velocity", [np.nan, np.nan]) for inst in instances], m, where)
+    num_lidar = np.array([inst.get("num_lidar_pts", -1) for inst in instances], dtype=np.int64)
+    num_radar = np.array([inst.get("num_radar_pts", -1) for inst in instances], dtype=np.int64)
+    record = {
+        "token": r.get("token", ""),
+        "scene_name": r.get("scene_name", ""),
+        "timestamp": key_time,
+        "lidar_token": lidar.get("sample_data_token", ""),
+        "lidar_path": relative_path(lidar["lidar_path"], prefix.get("pts")),
+        "lidar2ego": lidar2ego,
+        "ego2global": ego2global,
+        "sweeps": sweeps,
+        "cams": cams,
+        "gt_labels": labels,
+        "gt_names": names,
+        "num_lidar_pts": num_lidar,
+        "num_radar_pts": num_radar,
+        "valid_flag": np.array(
+            [inst.get("bbox_3d_isvalid", n_l + n_r > 0) for inst, n_l, n_r in zip(instances, num_lidar, num_radar)],
+            dtype=bool,
+        ),
+    }
+    return _finish(record, boxes7, velocity, velocity_valid, where)
 
 
 def _lidar2cam_translation_is_negated(raw: list[dict], margin: float = 0.2) -> bool:
@@ -267,17 +293,27 @@ def _lidar2cam_translation_is_negated(raw: list[dict], margin: float = 0.2) -> b
     """
     votes = []
     for r in raw:
-        if r.get("lidar_points", {}).get("lidar2ego") is None:
+        try:
+            votes += _lidar2cam_votes(r, margin)
+        except (ValueError, TypeError, IndexError, AttributeError):  # malformed: parsing the record names it
             continue
-        lidar2ego = np.asarray(r["lidar_points"]["lidar2ego"], dtype=np.float64)
-        for cam in (r.get("images") or {}).values():
-            if not cam or cam.get("cam2ego") is None or cam.get("lidar2cam") is None:
-                continue
-            lidar2cam = np.asarray(cam["lidar2cam"], dtype=np.float64)
-            expected = (np.linalg.inv(lidar2ego) @ np.asarray(cam["cam2ego"], dtype=np.float64))[:3, 3]
-            as_file = np.linalg.inv(lidar2cam)[:3, 3]
-            votes.append(np.linalg.norm(-lidar2cam[:3, 3] - expected) + margin < np.linalg.norm(as_file - expected))
     return bool(votes) and float(np.mean(votes)) > 0.5
+
+
+def _lidar2cam_votes(r: dict, margin: float) -> list[bool]:
+    """Per camera of a v1.x record with ``cam2ego``: whether ``-t`` is the better camera position."""
+    if r.get("lidar_points", {}).get("lidar2ego") is None:
+        return []
+    lidar2ego = np.asarray(r["lidar_points"]["lidar2ego"], dtype=np.float64)
+    votes = []
+    for cam in (r.get("images") or {}).values():
+        if not cam or cam.get("cam2ego") is None or cam.get("lidar2cam") is None:
+            continue
+        lidar2cam = np.asarray(cam["lidar2cam"], dtype=np.float64)
+        expected = (np.linalg.inv(lidar2ego) @ np.asarray(cam["cam2ego"], dtype=np.float64))[:3, 3]
+        as_file = np.linalg.inv(lidar2cam)[:3, 3]
+        votes.append(np.linalg.norm(-lidar2cam[:3, 3] - expected) + margin < np.linalg.norm(as_file - expected))
+    return votes
 
 
 def _sweep_to_lidar(sweep: dict, lidar2ego: np.ndarray, ego2global: np.ndarray, where: str) -> np.ndarray:
@@ -288,11 +324,12 @@ def _sweep_to_lidar(sweep: dict, lidar2ego: np.ndarray, ego2global: np.ndarray, 
     """
     points = sweep.get("lidar_points", {})
     if sweep.get("ego2global") is not None and points.get("lidar2ego") is not None:
-        sweep_pose = np.asarray(sweep["ego2global"], dtype=np.float64) @ np.asarray(points["lidar2ego"], dtype=np.float64)
-        return np.linalg.inv(ego2global @ lidar2ego) @ sweep_pose
+        pose = [check_matrix(m, (4, 4), f"{where}.{k}", rigid=True) for m, k in ((sweep["ego2global"], "ego2global"),
+                                                                              (points["lidar2ego"], "lidar_points.lidar2ego"))]  # fmt: skip
+        return np.linalg.inv(ego2global @ lidar2ego) @ pose[0] @ pose[1]
     for key in ("lidar2sensor", "lidar2cam"):
         if points.get(key) is not None:
-            return np.linalg.inv(np.asarray(points[key], dtype=np.float64))
+            return np.linalg.inv(check_matrix(points[key], (4, 4), f"{where}.lidar_points.{key}", rigid=True))
     raise ValueError(f"{where}: a lidar_sweeps entry has neither poses nor lidar2sensor")
 
 
@@ -322,6 +359,10 @@ def _read_each(raw: list, where: str, parse) -> list[dict[str, Any]]:
             records.append(parse(r, here))
         except KeyError as exc:
             raise ValueError(f"{here}: missing field {exc.args[0]!r}") from None
+        except (TypeError, IndexError, AttributeError) as exc:  # a field of the wrong type or shape
+            raise ValueError(f"{here}: malformed record ({type(exc).__name__}: {exc})") from None
+        except ValueError as exc:  # numpy's and pyquaternion's messages name no record
+            raise (exc if here in str(exc) else ValueError(f"{here}: {exc}")) from None
     return records
 
 
@@ -344,10 +385,10 @@ def _legacy_record(r: dict, where: str) -> dict:
     ]
     names = [str(n) for n in r.get("gt_names", [])]
     m = len(names)
-    boxes = np.asarray(r.get("gt_boxes", np.zeros((0, 7))), dtype=np.float64).reshape(-1, 7)
+    boxes = _box_rows(r.get("gt_boxes", np.zeros((0, 7))), where, "gt_boxes", 7)
     if boxes.shape[0] != m:
         raise ValueError(f"{where}: {boxes.shape[0]} gt_boxes for {m} gt_names")
-    velocity, velocity_valid = _velocity(r.get("gt_velocity", np.full((m, 2), np.nan)), m)
+    velocity, velocity_valid = _velocity(r.get("gt_velocity", np.full((m, 2), np.nan)), m, where)
     record = {
         "token": r["token"],
         "scene_name": r.get("scene_name", ""),
@@ -439,14 +480,6 @@ def read_openpcdet_infos(path: str | Path) -> list[dict[str, Any]]:
     return _read_each(content, f"info file {path}, list", _openpcdet_record)
 
 
-def _matrix(value, where: str, field: str) -> np.ndarray:
-    """A finite ``(4, 4)`` float64 matrix, else ``ValueError`` naming ``field``."""
-    m = np.asarray(value, dtype=np.float64) if value is not None else np.zeros(0)
-    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-        raise ValueError(f"{where}: {field} must be a finite 4x4 matrix, got shape {m.shape}")
-    return m
-
-
 def _openpcdet_sweeps(raw: list, where: str) -> list[dict]:
     sweeps, seen = [], set()
     for j, sw in enumerate(raw):
@@ -459,7 +492,7 @@ def _openpcdet_sweeps(raw: list, where: str) -> list[dict]:
         sweeps.append(
             {
                 "path": relative_path(sw["lidar_path"]),
-                "sensor2lidar": _matrix(sw["transform_matrix"], where, f"sweeps[{j}].transform_matrix"),
+                "sensor2lidar": check_matrix(sw["transform_matrix"], (4, 4), f"{where}: sweeps[{j}].transform_matrix", rigid=True),
                 "time_lag": float(sw["time_lag"]),
             }
         )
@@ -471,22 +504,18 @@ def _openpcdet_record(r: dict, where: str) -> dict:
     key_time = key_time * 1e-6 if abs(key_time) > MICROSECONDS_ABOVE else key_time
     names = ["other" if n == "ignore" else n for n in map(str, r.get("gt_names", []))]
     m = len(names)
-    boxes = np.asarray(r.get("gt_boxes", np.zeros((0, 9))), dtype=np.float64)
-    if boxes.size == 0:
-        boxes = boxes.reshape(0, 9)
-    if boxes.ndim != 2 or boxes.shape[1] != 9:
-        raise ValueError(f"{where}: gt_boxes has shape {boxes.shape}, expected (N, 9) [x, y, z, l, w, h, yaw, vx, vy]")
+    boxes = _box_rows(r.get("gt_boxes", np.zeros((0, 9))), where, "gt_boxes", 9)  # [x, y, z, l, w, h, yaw, vx, vy]
     if boxes.shape[0] != m:
         raise ValueError(f"{where}: {boxes.shape[0]} gt_boxes for {m} gt_names")
-    velocity, velocity_valid = _velocity(boxes[:, 7:9], m)
+    velocity, velocity_valid = _velocity(boxes[:, 7:9], m, where)
     record = {
         "token": str(r["token"]),
         "scene_name": "",
         "timestamp": key_time,
         "lidar_token": "",
         "lidar_path": relative_path(r["lidar_path"]),
-        "lidar2ego": np.linalg.inv(_matrix(r["ref_from_car"], where, "ref_from_car")),
-        "ego2global": np.linalg.inv(_matrix(r["car_from_global"], where, "car_from_global")),
+        "lidar2ego": np.linalg.inv(check_matrix(r["ref_from_car"], (4, 4), f"{where}: ref_from_car", rigid=True)),
+        "ego2global": np.linalg.inv(check_matrix(r["car_from_global"], (4, 4), f"{where}: car_from_global", rigid=True)),
         "sweeps": _openpcdet_sweeps(r.get("sweeps") or [], where),
         "cams": _sensor2lidar_cams(r.get("cams")),
         "gt_labels": _name_labels(names),
