@@ -400,11 +400,18 @@ def validate_record(record: Any, where: str = "info record") -> None:
     if not isinstance(record["sweeps"], list):
         raise ValueError(f"{where}: sweeps must be a list, got a {type(record['sweeps']).__name__}")
     for i, sweep in enumerate(record["sweeps"]):
-        _check_sweep(sweep, f"{where}: sweeps[{i}]")
+        _check_fields(sweep, ("path", "sensor2lidar", "time_lag"), f"{where}: sweeps[{i}]")
+        _finite_number(sweep["time_lag"], f"{where}: sweeps[{i}]: time_lag")
+        if sweep["time_lag"] < 0:
+            raise ValueError(f"{where}: sweeps[{i}]: time_lag {sweep['time_lag']} is negative (a sweep after its keyframe)")
+    _check_matrices(record["sweeps"], "sensor2lidar", (4, 4), lambda i: f"{where}: sweeps[{i}]", rigid=True)
     if not isinstance(record["cams"], dict):
         raise ValueError(f"{where}: cams must be a dict, got a {type(record['cams']).__name__}")
-    for name, cam in record["cams"].items():
-        _check_camera(cam, f"{where}: cams[{name!r}]")
+    names, cams = list(record["cams"]), list(record["cams"].values())
+    for name, cam in zip(names, cams):
+        _check_fields(cam, ("path", "intrinsics", "camera2lidar", "lidar2image"), f"{where}: cams[{name!r}]")
+    for field, shape, rigid in (("intrinsics", (3, 3), True), ("camera2lidar", (4, 4), True), ("lidar2image", (4, 4), False)):
+        _check_matrices(cams, field, shape, lambda i: f"{where}: cams[{names[i]!r}]", rigid)
     _check_boxes(record, where)
 
 
@@ -428,27 +435,26 @@ def _finite_number(value: Any, what: str) -> None:
         raise ValueError(f"{what} must be a finite number, got {value!r}")
 
 
-def _check_sweep(sweep: Any, where: str) -> None:
-    if not isinstance(sweep, dict) or not isinstance(sweep.get("path"), str):
-        raise ValueError(f"{where}: expected a dict with a 'path' string, got {sweep!r:.80}")
-    if "sensor2lidar" not in sweep or "time_lag" not in sweep:
-        raise ValueError(f"{where}: missing field {'sensor2lidar' if 'sensor2lidar' not in sweep else 'time_lag'!r}")
-    check_matrix(sweep["sensor2lidar"], (4, 4), f"{where}: sensor2lidar", rigid=True)
-    _finite_number(sweep["time_lag"], f"{where}: time_lag")
-    if sweep["time_lag"] < 0:
-        raise ValueError(f"{where}: time_lag {sweep['time_lag']} is negative (a sweep after its keyframe)")
-
-
-def _check_camera(cam: Any, where: str) -> None:
-    fields = ("path", "intrinsics", "camera2lidar", "lidar2image")
-    if not isinstance(cam, dict) or any(f not in cam for f in fields):
-        lacks = [f for f in fields if not isinstance(cam, dict) or f not in cam]
+def _check_fields(item: Any, fields: tuple[str, ...], where: str) -> None:
+    """``item`` is a dict with ``fields``, the first of them (``path``) a string."""
+    lacks = [f for f in fields if not isinstance(item, dict) or f not in item]
+    if lacks:
         raise ValueError(f"{where}: expected a dict with {list(fields)}, missing {lacks}")
-    if not isinstance(cam["path"], str):
-        raise ValueError(f"{where}: path must be a string, got {cam['path']!r}")
-    check_matrix(cam["intrinsics"], (3, 3), f"{where}: intrinsics", rigid=True)
-    check_matrix(cam["camera2lidar"], (4, 4), f"{where}: camera2lidar", rigid=True)
-    check_matrix(cam["lidar2image"], (4, 4), f"{where}: lidar2image")
+    if not isinstance(item[fields[0]], str):
+        raise ValueError(f"{where}: {fields[0]} must be a string, got {item[fields[0]]!r}")
+
+
+def _check_matrices(items: list[dict], field: str, shape: tuple[int, int], where_of, rigid: bool) -> None:
+    """:func:`check_matrix` of ``item[field]`` for every item, in one vectorised pass when all
+    are fine (a record has up to 16 of them); else the first bad one is named."""
+    try:
+        stack = np.asarray([item[field] for item in items], dtype=np.float64)
+        ok = stack.shape == (len(items), *shape) and bool(np.isfinite(stack).all()) and (not rigid or bool((np.abs(np.linalg.det(stack[:, :3, :3])) >= 1e-6).all()))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        for i, item in enumerate(items):
+            check_matrix(item[field], shape, f"{where_of(i)}: {field}", rigid)
 
 
 def _check_boxes(record: dict, where: str) -> None:
