@@ -215,6 +215,23 @@ def test_legacy_velocities_of_the_wrong_shape_are_refused(tmp_path, parse_files)
         read_legacy_infos(path)
 
 
+def test_corrupt_pickles_are_a_named_value_error(tmp_path):
+    # Single flipped bytes, seeded: whatever the unpickler trips on, the error names the file.
+    from dgfusion.data.readers import read_pickle
+
+    good = pickle.dumps({"infos": [{"a": np.arange(100), "b": "x" * 50}] * 5})
+    rng = np.random.default_rng(0)
+    path = tmp_path / "flipped.pkl"
+    for _ in range(300):
+        flipped = bytearray(good)
+        flipped[rng.integers(len(flipped))] = rng.integers(256)
+        path.write_bytes(bytes(flipped))
+        try:
+            read_pickle(path)
+        except ValueError as exc:
+            assert "flipped.pkl" in str(exc)
+
+
 def test_legacy_missing_field_names_it(tmp_path, parse_files):
     with (parse_files[0] / "legacy_v0.x" / "nus_info.pkl").open("rb") as f:
         raw = pickle.load(f)

@@ -50,7 +50,9 @@ def read_pickle(path: str | Path) -> Any:
     try:
         with path.open("rb") as f:
             return pickle.load(f)
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ValueError) as exc:
+    # A corrupt byte can make the unpickler fail in many ways (a huge length, a bad opcode argument).
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ValueError, TypeError, LookupError,
+            OverflowError, MemoryError) as exc:  # fmt: skip
         raise ValueError(f"info file {path} is not a readable pickle: {type(exc).__name__}: {exc}") from None
 
 

@@ -16,7 +16,8 @@ CBGS (class-balanced grouping and sampling, Zhu et al. 2019; mmdetection3d's
 ``CBGSDataset``): for each class c, ``S_c`` = indices of records holding at least one
 box of class c (boxes with label -1, and with ``use_valid_flag`` boxes without points,
 do not count); with ``f_c = |S_c| / sum_c' |S_c'|`` and the target fraction ``1/C``
-(C = classes present), ``floor(|S_c| * (1/C) / f_c)`` (= ``sum |S_c'| / C``) indices are drawn from ``S_c``
+(C = classes present), ``floor(|S_c| * (1/C) / f_c)`` (``sum |S_c'| / C`` up to float rounding,
+so one fewer where that is a whole number, as in mmdetection3d) indices are drawn from ``S_c``
 with replacement; the concatenation (class order, draws in draw order) is the epoch's
 index list. Drawn once from ``numpy.random.default_rng(seed)``, so the same infos and
 seed give the same list; classes with no sample are left out of ``C``.
