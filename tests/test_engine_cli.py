@@ -77,7 +77,17 @@ def test_ground_truth_as_predictions_scores_map_one(data_root, tmp_path):
     assert summary["mean_ap"] < 0.9 * len(present) / 10
 
 
-def test_train_evaluate_predict_commands(trained, data_root, tmp_path, capsys):
+def test_train_evaluate_predict_commands(trained, data_root, tmp_path, capsys, monkeypatch):
+    # evaluate and predict must run inference alike (the same autocast dtype on CUDA).
+    import dgfusion.engine.evaluate as evaluate_module
+
+    amp_dtypes, real_inference = [], evaluate_module.run_inference
+
+    def recording(*args, **kwargs):
+        amp_dtypes.append(kwargs.get("amp_dtype"))
+        return real_inference(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate_module, "run_inference", recording)
     assert os.path.realpath(trained / "latest.pth").endswith("step_2.pth")
     records = [json.loads(x) for x in (trained / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records if r["kind"] == "step"][-1] == 2
@@ -101,6 +111,7 @@ def test_train_evaluate_predict_commands(trained, data_root, tmp_path, capsys):
                    "--samples", val_tokens[1], "--out", str(pred), "--device", "cpu"])  # fmt: skip
     assert rc == 0
     boxes = json.loads(pred.read_text())
+    assert amp_dtypes == [torch.float16, torch.float16]  # bevfusion_small trains with fp16 autocast
     assert list(boxes) == [val_tokens[1]]
     entry = boxes[val_tokens[1]]
     assert len(entry["boxes"]) == len(entry["scores"]) == len(entry["names"])

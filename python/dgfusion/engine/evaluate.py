@@ -23,6 +23,12 @@ from dgfusion.config import DetectorConfig
 from dgfusion.structures import Detections, collate
 
 
+def inference_amp_dtype(cfg) -> torch.dtype | None:
+    """The autocast dtype of inference: the training one (``cfg.train.amp``), so that
+    ``evaluate`` and ``predict`` give the same boxes on CUDA."""
+    return getattr(torch, cfg.train.amp_dtype) if cfg.train.amp else None
+
+
 def run_inference(
     model: nn.Module,
     dataset: Dataset,
@@ -134,7 +140,7 @@ def evaluate(
     dataset = build_dataset(cfg, data_root, infos, split=info_split, training=False, work_dir=out)
     detections, metas = run_inference(
         model, dataset, dev, batch_size=batch_size, workers=workers, progress=progress,
-        amp_dtype=getattr(torch, cfg.train.amp_dtype) if cfg.train.amp else None,
+        amp_dtype=inference_amp_dtype(cfg),
     )
     results_path = write_results(export_results(detections, metas), out / "results_nusc.json")
     summary = run_detection_eval(

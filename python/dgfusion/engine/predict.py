@@ -61,7 +61,7 @@ def predict_with_tokens(
     from dgfusion.checks import at_least, in_range
     from dgfusion.engine.data import build_dataset, resolve_infos, select_tokens
     from dgfusion.engine.distributed import resolve_device
-    from dgfusion.engine.evaluate import load_detector, run_inference
+    from dgfusion.engine.evaluate import inference_amp_dtype, load_detector, run_inference
 
     at_least("--batch-size", batch_size, 1)
     in_range("--score-threshold", score_threshold, 0.0, 1.0)
@@ -72,7 +72,9 @@ def predict_with_tokens(
     if samples:
         records = select_tokens(records, list(samples))
     dataset = build_dataset(cfg, data_root, records, split=split, training=False)
-    detections, metas = run_inference(model, dataset, dev, batch_size=batch_size, progress=progress)
+    detections, metas = run_inference(
+        model, dataset, dev, batch_size=batch_size, progress=progress, amp_dtype=inference_amp_dtype(cfg)
+    )
     kept = [_above(d, score_threshold) for d in detections]
     return [m["token"] for m in metas], kept
 
