@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 
@@ -72,3 +73,23 @@ def test_single_files_and_bad_runs(runs, tmp_path):
     bad.write_text(json.dumps({"loss": 1.0}))
     with pytest.raises(ValueError, match="neither a devkit metrics summary nor a breakdown"):
         load_metrics(bad)
+
+
+def test_a_metric_of_one_run_only_shows_a_dash(runs):
+    a, b = load_metrics(runs[0]), load_metrics(runs[1])
+    del b["AP car"]
+    rows = {r.name: r for r in compare_metrics(a, b)}
+    assert rows["AP car"].a == pytest.approx(80.0)
+    assert math.isnan(rows["AP car"].b) and math.isnan(rows["AP car"].diff)
+    assert list(rows) == list(a)  # a's order; nothing dropped
+
+
+def test_report_tables_take_classes_and_thresholds_of_either_run():
+    from dgfusion.evaluation.report import per_class_table, recall_comparison
+
+    table = per_class_table({"A": {"mean_dist_aps": {"car": 0.5}}, "B": {"mean_dist_aps": {"car": 0.6, "bus": 0.2}}})
+    assert "| bus | - | 20.0 |" in table
+    ra = {"name": "all", "mask": "none", "num_gt": 3, "recall": {"recall": {"0.5": 0.5, "0.7": 0.25}}}
+    rb = {**ra, "recall": {"recall": {"0.5": 0.75}}}
+    table = recall_comparison({"subsets": [ra]}, {"subsets": [rb]}, "A", "B")
+    assert "| all (3 GT) | 0.5 | 50.0 | 75.0 | +25.0 |" in table and "| all (3 GT) | 0.7 | 25.0 | - | - |" in table

@@ -107,8 +107,10 @@ class Row:
 
 
 def compare_metrics(a: dict[str, Metric], b: dict[str, Metric]) -> list[Row]:
-    """The rows for the metrics both runs have, in ``a``'s order."""
-    return [Row(name, ma.shown, b[name].shown, ma.score) for name, ma in a.items() if name in b]
+    """A row per metric of either run, in ``a``'s order then ``b``'s; a run without it shows NaN ("-")."""
+    nan = math.nan
+    rows = [Row(name, ma.shown, b[name].shown if name in b else nan, ma.score) for name, ma in a.items()]
+    return rows + [Row(name, nan, mb.shown, mb.score) for name, mb in b.items() if name not in a]
 
 
 def format_table(rows: list[Row], name_a: str, name_b: str) -> str:
@@ -132,9 +134,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     name_a, name_b = args.names or (Path(args.run_a).name, Path(args.run_b).name)
-    rows = compare_metrics(load_metrics(args.run_a), load_metrics(args.run_b))
-    if not rows:
+    metrics_a, metrics_b = load_metrics(args.run_a), load_metrics(args.run_b)
+    if not metrics_a.keys() & metrics_b.keys():
         raise ValueError(f"compare: {args.run_a} and {args.run_b} have no metric in common")
+    rows = compare_metrics(metrics_a, metrics_b)
     table = format_table(rows, name_a, name_b)
     print(table)
     if args.out:
@@ -142,7 +145,8 @@ def run(args: argparse.Namespace) -> int:
         args.out.write_text(table + "\n")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        payload = [{"metric": r.name, "a": r.a, "b": r.b, "diff": r.diff, "percent": r.score} for r in rows]
+        known = lambda v: None if math.isnan(v) else v  # noqa: E731 (strict JSON has no NaN)
+        payload = [{"metric": r.name, "a": known(r.a), "b": known(r.b), "diff": known(r.diff), "percent": r.score} for r in rows]
         args.json.write_text(json.dumps(payload, indent=2))
     return 0
 

@@ -31,7 +31,7 @@ def metrics_table(summaries: Mapping[str, Mapping]) -> str:
 def per_class_table(summaries: Mapping[str, Mapping]) -> str:
     """AP per class (in %), one column per run."""
     names = list(summaries)
-    classes = list(next(iter(summaries.values())).get("mean_dist_aps", {}))
+    classes = list(dict.fromkeys(c for summary in summaries.values() for c in summary.get("mean_dist_aps", {})))
     lines = ["| Class | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 1)]
     for cls in classes:
         lines.append(f"| {cls} | " + " | ".join(_pct(summaries[n]["mean_dist_aps"].get(cls)) for n in names) + " |")
@@ -70,8 +70,8 @@ def recall_comparison(run_a: Mapping, run_b: Mapping, name_a: str, name_b: str, 
         if rb is None:
             continue
         for t, va in ra["recall"]["recall"].items():
-            vb = rb["recall"]["recall"][t]
-            lines.append(f"| {ra['name']} ({ra['num_gt']} GT) | {t} | {_pct(va)} | {_pct(vb)} | {_signed_pct(vb - va)} |")
+            vb = rb["recall"]["recall"].get(t)  # None ("-") when B used other thresholds
+            lines.append(f"| {ra['name']} ({ra['num_gt']} GT) | {t} | {_pct(va)} | {_pct(vb)} | {_signed_pct(None if vb is None else vb - va)} |")
     return "\n".join(lines)
 
 
