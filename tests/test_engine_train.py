@@ -71,6 +71,34 @@ def test_checkpoints_latest_pointer_and_logs(tmp_path):
     assert ckpt["config_name"] == "toy" and ckpt["epoch"] == 2 and ckpt["epoch_step"] == 0
 
 
+def _tensorboard_steps(work_dir, tag="train/loss") -> list[int]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(work_dir / "tensorboard"))
+    acc.Reload()
+    return [e.step for e in acc.Scalars(tag)]
+
+
+def test_logs_after_a_resume_hold_each_step_once_with_the_rate_it_used(tmp_path):
+    _run(tmp_path, stop_at_step=3)
+    _run(tmp_path, resume=True, stop_at_step=5)  # steps 4 and 5 logged, then "crash" back to step 3
+    _run(tmp_path, resume=tmp_path / "step_3.pth")
+    records = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in records if r["kind"] == "step"]
+    assert steps == list(range(1, 9))  # 4 and 5 once: the resumed run trained them again
+    assert _tensorboard_steps(tmp_path) == list(range(1, 9))  # step 3, logged before its checkpoint, kept
+    tc = toy_config().train
+    used = [tc.lr * lr_factor(s - 1, 8, tc) for s in steps]  # step s runs with the factor of index s - 1
+    assert [r["lr"] for r in records if r["kind"] == "step"] == pytest.approx(used, rel=1e-12)
+
+
+def test_resuming_with_another_batch_size_is_refused(tmp_path):
+    _run(tmp_path, stop_at_step=1)
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match=r"trained with batch size 2, this run has 4.*--batch-size 2"):
+        fit(ToyDetector(), ToyDataset(8), toy_config(batch_size=4), tmp_path, resume=True, progress=False)
+
+
 def test_a_work_dir_with_a_run_needs_resume_or_overwrite(tmp_path):
     _run(tmp_path, stop_at_step=3)
     (tmp_path / "notes.txt").write_text("mine")

@@ -19,6 +19,10 @@ A work dir that already holds a run (a checkpoint or a non-empty log) is refused
 the run resumes (``--resume``) or replaces it (``--overwrite``: these files of the old
 run are deleted first, anything else in the folder stays), so logs never mix two runs.
 
+On resume, what the log (``log.jsonl`` and TensorBoard) holds after the checkpoint's step
+is dropped: those steps are trained again, so each step is logged once. The batch size
+must stay (the position in an epoch is counted in batches).
+
 Resuming is exact: model (with its buffers), optimiser, scheduler, GradScaler, the
 per-rank RNG states, epoch, step and the position inside the epoch's sample order
 are restored, so N steps straight and N/2 + resume + N/2 give the same weights
@@ -171,6 +175,7 @@ def fit(
         start_epoch, epoch_step, step = int(state["epoch"]), int(state["epoch_step"]), int(state["step"])
         if ctx.rank < len(state["rng"]):
             ckpt_io.restore_rng_state(state["rng"][ctx.rank])
+        _check_same_batches(state, tc, path)
         if int(state.get("world_size", 1)) != ctx.world_size and ctx.is_main:
             print(
                 f"warning: resuming a {state.get('world_size')}-process run with {ctx.world_size} processes; "
@@ -197,7 +202,7 @@ def fit(
         generator=generator,
         worker_init_fn=_seed_worker,
     )
-    logger = _Logger(work_dir, enabled=ctx.is_main, purge_step=step if resume else None)
+    logger = _Logger(work_dir, enabled=ctx.is_main, resumed_at=step if resume else None)
     if ctx.is_main:
         work_dir.mkdir(parents=True, exist_ok=True)
         save_config(cfg, work_dir / "config.yaml")
@@ -246,6 +251,7 @@ def fit(
             tic = time.perf_counter()
             for batch in loader:
                 batch = batch.to(device, non_blocking=True)
+                lr = optimizer.param_groups[0]["lr"]  # the rate this step uses, before the scheduler moves on
                 values, grad_norm = _train_step(model, batch, optimizer, scaler, params, tc, amp, ctx, step + 1, last_ckpt)
                 scheduler.step()
                 step += 1
@@ -255,7 +261,7 @@ def fit(
                 toc = time.perf_counter()
                 speed = batch.batch_size * ctx.world_size / max(toc - tic, 1e-9)
                 tic = toc
-                logger.step(step, epoch + 1, optimizer.param_groups[0]["lr"], values, grad_norm, speed, tc.log_interval)
+                logger.step(step, epoch + 1, lr, values, grad_norm, speed, tc.log_interval)
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(loss=f"{values['loss']:.4f}", samples_s=f"{speed:.2f}")
@@ -323,7 +329,8 @@ def _train_step(
 class _Logger:
     """log.jsonl + TensorBoard on rank 0; step records average the steps since the last one."""
 
-    def __init__(self, work_dir: Path, enabled: bool, purge_step: int | None):
+    def __init__(self, work_dir: Path, enabled: bool, resumed_at: int | None):
+        """``resumed_at``: the checkpoint's step; what the run logged after it is dropped (it is trained again)."""
         self.enabled = enabled
         self.pending: list[dict[str, Any]] = []
         self.start = time.time()
@@ -332,8 +339,13 @@ class _Logger:
         from torch.utils.tensorboard import SummaryWriter
 
         work_dir.mkdir(parents=True, exist_ok=True)
-        self.file = open(work_dir / "log.jsonl", "a")
-        self.writer = SummaryWriter(str(work_dir / "tensorboard"), purge_step=purge_step)
+        log = work_dir / "log.jsonl"
+        if resumed_at is not None and log.is_file():
+            _truncate_log(log, resumed_at)
+        self.file = open(log, "a")
+        # TensorBoard drops events at steps >= purge_step: those after the checkpoint.
+        purge = None if resumed_at is None else resumed_at + 1
+        self.writer = SummaryWriter(str(work_dir / "tensorboard"), purge_step=purge)
 
     def step(self, step: int, epoch: int, lr: float, values: dict[str, float], grad_norm: float, speed: float, every: int) -> None:
         if not self.enabled:
@@ -400,6 +412,31 @@ def _seed_worker(worker_id: int) -> None:
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     random.seed(seed)
+
+
+def _truncate_log(log: Path, step: int) -> None:
+    """Keeps the records of ``log`` up to ``step`` (a resume trains the later steps again)."""
+    kept = [line for line in log.read_text().splitlines() if _record_step(line) <= step]
+    log.write_text("".join(line + "\n" for line in kept))
+
+
+def _record_step(line: str) -> float:
+    try:
+        rec = json.loads(line)
+    except json.JSONDecodeError:
+        return -math.inf  # kept as it is; the log's readers report it
+    step = rec.get("step") if isinstance(rec, dict) else None
+    return step if isinstance(step, (int, float)) else -math.inf
+
+
+def _check_same_batches(state: dict, tc: TrainConfig, path: Path) -> None:
+    """A resume must keep the batch size: the position in the epoch's sample order is counted in batches."""
+    saved = state.get("config", {}).get("train", {}).get("batch_size")
+    if saved is not None and saved != tc.batch_size:
+        raise ValueError(
+            f"--resume: checkpoint {path} was trained with batch size {saved}, this run has {tc.batch_size}; "
+            f"resuming would repeat or skip samples (resume with --batch-size {saved})"
+        )
 
 
 # --------------------------------------------------------------------------- work dir
