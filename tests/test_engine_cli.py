@@ -258,6 +258,7 @@ def test_torchrun_two_processes_on_cpu(data_root, tmp_path):
         capture_output=True, text=True, env=env, timeout=170,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("trained 2 steps") == 1  # rank 0 reports
     ckpt = torch.load(work / "latest.pth", weights_only=True)
     assert ckpt["world_size"] == 2 and len(ckpt["rng"]) == 2 and ckpt["step"] == 2
     assert sorted(p.name for p in work.glob("*.pth")) == ["latest.pth", "step_2.pth"]

@@ -36,6 +36,7 @@ import argparse
 import itertools
 import json
 import math
+import os
 import random
 import re
 import shutil
@@ -580,5 +581,6 @@ def run(args: argparse.Namespace) -> int:
         epochs=args.epochs, max_steps=args.max_steps, batch_size=args.batch_size, device=args.device,
         workers=args.workers, stop_at_step=args.stop_at_step, progress=not args.no_progress, split=args.split,
     )
-    print(f"trained {result.step} steps; checkpoint: {result.checkpoint}")
+    if int(os.environ.get("RANK", "0")) == 0:  # one line under torchrun, not one per process
+        print(f"trained {result.step} steps; checkpoint: {result.checkpoint}")
     return 0
