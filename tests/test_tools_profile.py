@@ -140,3 +140,24 @@ def test_command_options_are_checked_first(option, message, capsys, monkeypatch)
     assert message in captured.err and "Traceback" not in captured.err
     assert "synthetic dataset" not in captured.out
     assert torch.get_num_threads() == threads
+
+
+def test_threads_option_sets_torch_and_the_rust_kernels(monkeypatch, capsys):
+    import dgfusion.tools.profile as profile
+    from dgfusion import ops
+    from dgfusion.cli import main
+
+    seen = {}
+
+    def stop(*args, **kwargs):  # after the options took effect, before any data is made
+        seen.update(torch=torch.get_num_threads(), kernels=ops.get_num_threads())
+        raise ValueError("stopped here")
+
+    monkeypatch.setattr(profile, "_dataset_for", stop)
+    before = (torch.get_num_threads(), ops.get_num_threads())
+    try:
+        assert main(["profile", "dgfusion_small", "--threads", "1"]) == 2
+    finally:
+        torch.set_num_threads(before[0])
+        ops.set_num_threads(before[1])
+    assert seen == {"torch": 1, "kernels": 1} and "stopped here" in capsys.readouterr().err

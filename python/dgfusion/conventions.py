@@ -1,7 +1,9 @@
 """The project's conventions, each defined once.
 
 Boxes: ``(x, y, z, dx, dy, dz, yaw[, vx, vy])`` float32 in the LiDAR frame, z at
-the box centre, ``dx`` along the heading, yaw counter-clockwise from +x.
+the box centre, ``dx`` along the heading, yaw counter-clockwise from +x. The LiDAR
+frame is nuScenes' ``LIDAR_TOP``: x to the vehicle's right, y forward, z up (its
+``lidar2ego`` turns it by -90 degrees about z into the ego frame, x forward).
 Conversion to nuScenes (``wlh``, quaternions, global frame) happens only at the
 data and evaluation edges.
 

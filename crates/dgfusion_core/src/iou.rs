@@ -2,8 +2,11 @@
 //!
 //! The BEV footprint of a box is a rotated rectangle; the intersection of two is
 //! found by clipping one rectangle by the four edge half-planes of the other
-//! (Sutherland-Hodgman, exact for convex polygons), in `f64`. Pairs whose
-//! axis-aligned bounding rectangles do not overlap are rejected before clipping.
+//! (Sutherland-Hodgman, exact for convex polygons), in `f64` and in coordinates
+//! relative to the first box's centre: absolute coordinates far from the origin
+//! (`x ~ 1e5` m) would make the shoelace terms `x y` so large that their rounding
+//! swamps a small footprint. Pairs whose axis-aligned bounding rectangles do not
+//! overlap are rejected before clipping.
 //! IoU is 0 when the union is 0 (two zero-area boxes).
 
 use rayon::prelude::*;
@@ -14,10 +17,11 @@ use crate::threads;
 
 type Point = [f64; 2];
 
-/// A box footprint prepared for overlap tests (corners counter-clockwise).
+/// A box footprint prepared for overlap tests.
 #[derive(Debug, Clone, Copy)]
 pub struct BevRect {
-    corners: [Point; 4],
+    /// Corners relative to `centre`, counter-clockwise.
+    offsets: [Point; 4],
     /// Axis-aligned bounds `(x_min, y_min, x_max, y_max)` of the corners.
     aabb: [f64; 4],
     area: f64,
@@ -34,16 +38,16 @@ impl BevRect {
         let (hx, hy) = ((b.dx as f64).abs() * 0.5, (b.dy as f64).abs() * 0.5);
         let (s, c) = (b.yaw as f64).sin_cos();
         let (cx, cy) = (b.x as f64, b.y as f64);
-        let corner = |u: f64, v: f64| [cx + u * c - v * s, cy + u * s + v * c];
-        let corners = [corner(-hx, -hy), corner(hx, -hy), corner(hx, hy), corner(-hx, hy)];
+        let offset = |u: f64, v: f64| [u * c - v * s, u * s + v * c];
+        let offsets = [offset(-hx, -hy), offset(hx, -hy), offset(hx, hy), offset(-hx, hy)];
         let mut aabb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
-        for p in &corners {
-            aabb[0] = aabb[0].min(p[0]);
-            aabb[1] = aabb[1].min(p[1]);
-            aabb[2] = aabb[2].max(p[0]);
-            aabb[3] = aabb[3].max(p[1]);
+        for p in &offsets {
+            aabb[0] = aabb[0].min(cx + p[0]);
+            aabb[1] = aabb[1].min(cy + p[1]);
+            aabb[2] = aabb[2].max(cx + p[0]);
+            aabb[3] = aabb[3].max(cy + p[1]);
         }
-        BevRect { corners, aabb, area: 4.0 * hx * hy, centre: [cx, cy], axis: [c, s], half: [hx, hy] }
+        BevRect { offsets, aabb, area: 4.0 * hx * hy, centre: [cx, cy], axis: [c, s], half: [hx, hy] }
     }
 
     /// An upper bound of the intersection area with `other`: the overlap of this
@@ -147,13 +151,16 @@ pub fn intersection_area(a: &BevRect, b: &BevRect) -> f64 {
     if !(a.area > 0.0 && b.area > 0.0) {
         return 0.0;
     }
+    // In a's frame: the centre difference of f32 inputs is exact in f64.
+    let d = [b.centre[0] - a.centre[0], b.centre[1] - a.centre[1]];
+    let b_corners = b.offsets.map(|o| [d[0] + o[0], d[1] + o[1]]);
     // Ping-pong between two buffers (swapping references, not the arrays).
     let (mut p, mut q) = (Poly::empty(), Poly::empty());
-    p.v[..4].copy_from_slice(&a.corners);
+    p.v[..4].copy_from_slice(&a.offsets);
     p.n = 4;
     let (mut src, mut dst) = (&mut p, &mut q);
     for k in 0..4 {
-        clip(src, b.corners[k], b.corners[(k + 1) & 3], dst);
+        clip(src, b_corners[k], b_corners[(k + 1) & 3], dst);
         std::mem::swap(&mut src, &mut dst);
         if src.n < 3 {
             return 0.0;
@@ -169,10 +176,10 @@ pub fn intersection_area(a: &BevRect, b: &BevRect) -> f64 {
 
 /// IoU from an intersection and the two areas; 0 when the union is 0.
 #[inline]
-fn ratio(inter: f64, area_a: f64, area_b: f64) -> f32 {
+fn ratio(inter: f64, area_a: f64, area_b: f64) -> f64 {
     let union = area_a + area_b - inter;
     if union > 0.0 && inter > 0.0 {
-        (inter / union).clamp(0.0, 1.0) as f32
+        (inter / union).clamp(0.0, 1.0)
     } else {
         0.0
     }
@@ -180,6 +187,11 @@ fn ratio(inter: f64, area_a: f64, area_b: f64) -> f32 {
 
 /// IoU of two prepared footprints.
 pub fn iou_rect(a: &BevRect, b: &BevRect) -> f32 {
+    iou_rect_f64(a, b) as f32
+}
+
+/// [`iou_rect`] before rounding to `f32`, for threshold tests (NMS) that must not round.
+pub fn iou_rect_f64(a: &BevRect, b: &BevRect) -> f64 {
     ratio(intersection_area(a, b), a.area, b.area)
 }
 
@@ -203,7 +215,7 @@ fn iou_3d_prepared(a: &Box3d, ra: &BevRect, b: &Box3d, rb: &BevRect) -> f32 {
         return 0.0;
     }
     let inter = intersection_area(ra, rb) * h;
-    ratio(inter, ra.area * (a.dz as f64).abs(), rb.area * (b.dz as f64).abs())
+    ratio(inter, ra.area * (a.dz as f64).abs(), rb.area * (b.dz as f64).abs()) as f32
 }
 
 /// 3D IoU of two boxes (z at the centre).
@@ -321,6 +333,18 @@ mod tests {
         assert_eq!(iou_bev(&bx(0.0, 0.0, 0.0, 1.0, 0.0), &bx(0.0, 0.0, 1.0, 1.0, 0.0)), 0.0);
         // NaN never panics and gives 0.
         assert_eq!(iou_bev(&bx(f32::NAN, 0.0, 1.0, 1.0, 0.0), &bx(0.0, 0.0, 1.0, 1.0, 0.0)), 0.0);
+    }
+
+    #[test]
+    fn small_boxes_far_from_the_origin_keep_their_iou() {
+        // 3 cm boxes 1/128 m apart, at the origin and at ~1e5 m, where f32 still holds the
+        // centres exactly (its spacing there is 1/128): the IoU must not change.
+        let pair = |x: f32, y: f32| iou_bev(&bx(x, y, 1.0 / 32.0, 1.0 / 32.0, 0.3), &bx(x + 1.0 / 128.0, y, 1.0 / 32.0, 1.0 / 32.0, 0.9));
+        let near = pair(0.0, 0.0);
+        assert!(near > 0.5 && near < 0.9, "{near}");
+        for (x, y) in [(98304.0, 98304.0), (-98304.0, 65536.0), (98304.0, -131000.0)] {
+            assert!((pair(x, y) - near).abs() < 1e-6, "{} vs {near} at ({x}, {y})", pair(x, y));
+        }
     }
 
     #[test]

@@ -7,7 +7,7 @@
 
 use crate::boxes::Box3d;
 use crate::error::{Error, Result};
-use crate::iou::{iou_rect, prepare};
+use crate::iou::{iou_rect_f64, prepare};
 
 /// Indices of `scores` by descending score, stable on ties, cut to `pre_max_size`.
 fn order(scores: &[f32], pre_max_size: Option<usize>) -> Result<Vec<usize>> {
@@ -44,14 +44,15 @@ fn greedy(order: &[usize], post_max_size: Option<usize>, overlaps: impl Fn(usize
     kept.into_iter().map(|i| i as i64).collect()
 }
 
-/// Rotated BEV NMS: a box is suppressed when its IoU with a kept box is `> iou_threshold`.
+/// Rotated BEV NMS: a box is suppressed when its IoU with a kept box is `> iou_threshold`
+/// (compared in `f64`, so an IoU just above the threshold is not rounded down to it).
 ///
 /// `pre_max_size` keeps only the best candidates before suppression,
 /// `post_max_size` stops after that many boxes are kept.
 pub fn nms_bev(
     boxes: &[Box3d],
     scores: &[f32],
-    iou_threshold: f32,
+    iou_threshold: f64,
     pre_max_size: Option<usize>,
     post_max_size: Option<usize>,
 ) -> Result<Vec<i64>> {
@@ -61,14 +62,14 @@ pub fn nms_bev(
     }
     let order = order(scores, pre_max_size)?;
     let rects = prepare(boxes);
-    Ok(greedy(&order, post_max_size, |k, i| iou_rect(&rects[k], &rects[i]) > iou_threshold))
+    Ok(greedy(&order, post_max_size, |k, i| iou_rect_f64(&rects[k], &rects[i]) > iou_threshold))
 }
 
 /// CenterPoint's circle NMS on BEV centres `(N, 2)` row-major: a centre is
 /// suppressed when its distance to a kept centre is `<= min_distance` metres
 /// (CenterPoint compares the squared distance `<=` its `min_radius`; pass
 /// `sqrt(min_radius)` to reproduce its configs). Distances are computed in `f64`.
-pub fn circle_nms(centers: &[f32], scores: &[f32], min_distance: f32, post_max_size: Option<usize>) -> Result<Vec<i64>> {
+pub fn circle_nms(centers: &[f32], scores: &[f32], min_distance: f64, post_max_size: Option<usize>) -> Result<Vec<i64>> {
     if !centers.len().is_multiple_of(2) {
         return Err(Error::invalid("centers", "expected (N, 2) centres"));
     }
@@ -77,7 +78,7 @@ pub fn circle_nms(centers: &[f32], scores: &[f32], min_distance: f32, post_max_s
         return Err(Error::invalid("min_distance", format!("expected a distance >= 0, got {min_distance}")));
     }
     let order = order(scores, None)?;
-    let limit = (min_distance as f64) * (min_distance as f64);
+    let limit = min_distance * min_distance;
     Ok(greedy(&order, post_max_size, |k, i| {
         let dx = centers[2 * k] as f64 - centers[2 * i] as f64;
         let dy = centers[2 * k + 1] as f64 - centers[2 * i + 1] as f64;
@@ -88,14 +89,14 @@ pub fn circle_nms(centers: &[f32], scores: &[f32], min_distance: f32, post_max_s
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::iou::iou_bev;
+    use crate::iou::BevRect;
 
     fn bx(x: f32, y: f32, yaw: f32) -> Box3d {
         Box3d { x, y, z: 0.0, dx: 4.0, dy: 2.0, dz: 1.5, yaw }
     }
 
     /// The textbook formulation: suppress every later box overlapping a kept one.
-    fn reference(boxes: &[Box3d], scores: &[f32], thr: f32) -> Vec<i64> {
+    fn reference(boxes: &[Box3d], scores: &[f32], thr: f64) -> Vec<i64> {
         let mut idx: Vec<usize> = (0..boxes.len()).collect();
         idx.sort_by(|&a, &b| scores[b].partial_cmp(&scores[a]).unwrap());
         let mut suppressed = vec![false; boxes.len()];
@@ -106,7 +107,7 @@ mod tests {
             }
             keep.push(i as i64);
             for &j in &idx[p + 1..] {
-                if iou_bev(&boxes[i], &boxes[j]) > thr {
+                if iou_rect_f64(&BevRect::new(&boxes[i]), &BevRect::new(&boxes[j])) > thr {
                     suppressed[j] = true;
                 }
             }
@@ -127,6 +128,17 @@ mod tests {
         assert!(nms_bev(&boxes, &scores[..3], 0.5, None, None).is_err());
         assert!(nms_bev(&boxes, &[0.1, f32::NAN, 0.2, 0.3], 0.5, None, None).is_err());
         assert!(nms_bev(&[], &[], 0.5, None, None).unwrap().is_empty());
+    }
+
+    #[test]
+    fn an_iou_just_above_the_threshold_suppresses() {
+        // Boxes of length w offset by s along x: IoU (w - s) / (w + s) = 0.5 + 8.8e-9, which
+        // rounds to 0.5 in f32 (and would then not be > 0.5).
+        let (w, s) = (2.5519319f32, 0.85064393f32);
+        let boxes = [Box3d { dx: w, ..bx(0.0, 0.0, 0.0) }, Box3d { dx: w, ..bx(s, 0.0, 0.0) }];
+        let exact = (w as f64 - s as f64) / (w as f64 + s as f64);
+        assert!(exact > 0.5 && (exact as f32) == 0.5);
+        assert_eq!(nms_bev(&boxes, &[0.9, 0.8], 0.5, None, None).unwrap(), vec![0]);
     }
 
     #[test]

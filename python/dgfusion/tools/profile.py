@@ -39,6 +39,8 @@ from typing import Callable, Iterator
 import torch
 from torch import nn
 
+from dgfusion import ops
+
 # (row label, stages it sums): the paper's rows, then the detail rows.
 TABLE_ROWS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("Multi-modal encoders", ("lidar_encoder", "camera_encoder")),
@@ -324,6 +326,7 @@ def profile_pair(
         "baseline_config": base_cfg.name,
         "device": _device_name(device),
         "threads": torch.get_num_threads(),
+        "kernel_threads": ops.get_num_threads(),
         "repeats": repeats,
         "warmup": warmup,
         "checkpoint": str(checkpoint) if checkpoint else None,
@@ -341,7 +344,8 @@ def to_markdown(result: dict) -> str:
     """The latency table (ms) in the paper's layout, both models side by side, with the ratio."""
     base, dg = result["models"]["baseline"], result["models"]["dgfusion"]
     lines = [
-        f"Latency per forward, batch 1, {result['device']} ({result['threads']} threads), "
+        f"Latency per forward, batch 1, {result['device']} ({result['threads']} torch threads, "
+        f"{result.get('kernel_threads', '?')} Rust kernel threads), "
         f"median of {result['repeats']} after {result['warmup']} warm-up runs; the whole forward "
         "timed in runs of their own, without the per-component timers.",
         "",
@@ -402,7 +406,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default="val", help="split of the profiled sample (default: val)")
     parser.add_argument("--index", type=int, default=0, help="sample index (default: 0)")
     parser.add_argument("--gamma", type=float, help="override the proposal score threshold, in [0, 1] (0: full load when untrained)")
-    parser.add_argument("--threads", type=int, help="torch CPU threads, >= 1 (default: torch's choice)")
+    parser.add_argument("--threads", type=int, help="CPU threads of torch and of the Rust kernels, >= 1 (default: their own)")
     parser.add_argument("--out", help="also write profile.json and profile.md into this folder")
 
 
@@ -420,6 +424,7 @@ def run(args: argparse.Namespace) -> int:
         cfg.dgfusion = dataclasses.replace(cfg.dgfusion, gamma=float(args.gamma))  # checked like the config
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+        ops.set_num_threads(args.threads)
     with _dataset_for(cfg, args.data_root, args.infos, args.split) as dataset:
         result = profile_pair(
             cfg, dataset, device=args.device, checkpoint=args.checkpoint,

@@ -264,12 +264,13 @@ def draw_curves(path: str | Path, logs: dict[str, str | Path] | str | Path, titl
             raise ValueError(f"visualize: {log} holds no step records")
         colour = f"C{i}"
         steps = [r["step"] for r in records]
-        ax_loss.plot(steps, [r["loss"] for r in records], color=colour, lw=2, label=f"{name}: loss")
+        marker = "o" if len(steps) < 20 else None  # a line of one point would not show
+        ax_loss.plot(steps, [r["loss"] for r in records], color=colour, lw=2, marker=marker, label=f"{name}: loss")
         terms = sorted({k for r in records for k in r.get("losses", {})})
         for j, term in enumerate(terms):
             values = [r.get("losses", {}).get(term, np.nan) for r in records]
             ax_loss.plot(steps, values, color=colour, lw=0.8, ls=(0, (1 + j % 4, 1)), alpha=0.7, label=f"{name}: {term}")
-        ax_lr.plot(steps, [r.get("lr", np.nan) for r in records], color=colour, label=name)
+        ax_lr.plot(steps, [r.get("lr", np.nan) for r in records], color=colour, marker=marker, label=name)
     ax_loss.set_yscale("symlog", linthresh=1e-3)
     ax_loss.set_xlabel("step")
     ax_loss.set_ylabel("loss (weighted)")

@@ -104,7 +104,7 @@ fn nms_bev<'py>(
     py: Python<'py>,
     boxes: PyReadonlyArray2<'py, f32>,
     scores: PyReadonlyArray1<'py, f32>,
-    iou_threshold: f32,
+    iou_threshold: f64,
     pre_max_size: Option<usize>,
     post_max_size: Option<usize>,
 ) -> PyResult<Array<'py, i64>> {
@@ -121,7 +121,7 @@ fn circle_nms<'py>(
     py: Python<'py>,
     centers: PyReadonlyArray2<'py, f32>,
     scores: PyReadonlyArray1<'py, f32>,
-    min_distance: f32,
+    min_distance: f64,
     post_max_size: Option<usize>,
 ) -> PyResult<Array<'py, i64>> {
     let (_, c, data) = rows(&centers)?;
