@@ -77,7 +77,7 @@ from typing import Any
 import numpy as np
 
 from dgfusion.conventions import CAMERA_NAMES, CLASS_NAMES, CLASS_TO_LABEL
-from dgfusion.data.tables import SCHEMA, check_records, check_table_files
+from dgfusion.data.tables import check_loaded_tables, check_table_files
 
 INFO_FORMAT = "dgfusion-infos"
 INFO_SCHEMA = 1
@@ -165,8 +165,7 @@ def open_nuscenes(data_root: str | Path, version: str):
         if isinstance(exc, KeyError):
             raise ValueError(f"nuScenes tables in {table_dir} reference a token that does not exist: {exc.args[0]!r}") from None
         raise ValueError(f"nuScenes tables in {table_dir} could not be read: {exc}") from None
-    for table in SCHEMA:
-        check_records(table, getattr(nusc, table), str(table_dir / f"{table}.json"))
+    check_loaded_tables(nusc, table_dir)
     return nusc
 
 
@@ -415,6 +414,10 @@ def validate_record(record: Any, where: str = "info record") -> None:
     _check_boxes(record, where)
 
 
+#: A rotation block whose determinant is below this (in magnitude) is singular.
+MIN_ROTATION_DET = 1e-6
+
+
 def check_matrix(value: Any, shape: tuple[int, int], what: str, rigid: bool = False) -> np.ndarray:
     """``value`` as a finite float64 array of ``shape``; ``rigid``: its rotation block is invertible."""
     try:
@@ -425,7 +428,7 @@ def check_matrix(value: Any, shape: tuple[int, int], what: str, rigid: bool = Fa
         raise ValueError(f"{what} must be a {shape[0]}x{shape[1]} matrix, got shape {m.shape}")
     if not np.all(np.isfinite(m)):
         raise ValueError(f"{what} has non-finite values")
-    if rigid and abs(np.linalg.det(m[:3, :3])) < 1e-6:
+    if rigid and abs(np.linalg.det(m[:3, :3])) < MIN_ROTATION_DET:
         raise ValueError(f"{what} has a singular rotation (determinant {np.linalg.det(m[:3, :3]):.3g})")
     return m
 
@@ -449,7 +452,8 @@ def _check_matrices(items: list[dict], field: str, shape: tuple[int, int], where
     are fine (a record has up to 16 of them); else the first bad one is named."""
     try:
         stack = np.asarray([item[field] for item in items], dtype=np.float64)
-        ok = stack.shape == (len(items), *shape) and bool(np.isfinite(stack).all()) and (not rigid or bool((np.abs(np.linalg.det(stack[:, :3, :3])) >= 1e-6).all()))
+        ok = stack.shape == (len(items), *shape) and bool(np.isfinite(stack).all())
+        ok = ok and (not rigid or bool((np.abs(np.linalg.det(stack[:, :3, :3])) >= MIN_ROTATION_DET).all()))
     except (TypeError, ValueError):
         ok = False
     if not ok:

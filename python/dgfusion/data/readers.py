@@ -19,8 +19,10 @@ i.e. files lie directly in the data root).
 
 from __future__ import annotations
 
+import functools
 import pickle
 import warnings
+from collections.abc import Sequence
 from pathlib import Path, PurePosixPath
 from typing import Any, Literal
 
@@ -210,9 +212,9 @@ def read_mmdet3d_infos(
             "cam2ego disagrees with them); using camera2lidar = [R^T | -t]",
             stacklevel=2,
         )
-    boxes_of = iter(legacy_to_boxes(b) if order == "legacy" else b for b in all_boxes)
-    parse = lambda r, here: _mmdet3d_record(r, here, next(boxes_of), id_to_name, prefix, lidar2cam_fixed)  # noqa: E731
-    return _read_each(raw, where, parse)
+    boxes = [legacy_to_boxes(b) if order == "legacy" else b for b in all_boxes]
+    parse = functools.partial(_mmdet3d_record, id_to_name=id_to_name, prefix=prefix, lidar2cam_fixed=lidar2cam_fixed)
+    return _read_each(raw, where, parse, boxes)
 
 
 def _mmdet3d_boxes(r: dict, where: str) -> np.ndarray:
@@ -221,7 +223,7 @@ def _mmdet3d_boxes(r: dict, where: str) -> np.ndarray:
 
 
 def _mmdet3d_record(
-    r: dict, where: str, boxes7: np.ndarray, id_to_name: dict[int, str], prefix: dict[str, str], lidar2cam_fixed: bool
+    r: dict, where: str, boxes7: np.ndarray, *, id_to_name: dict[int, str], prefix: dict[str, str], lidar2cam_fixed: bool
 ) -> dict:
     lidar = r.get("lidar_points", {})
     if "lidar_path" not in lidar:
@@ -350,15 +352,16 @@ def read_legacy_infos(path: str | Path) -> list[dict[str, Any]]:
     return _read_each(content["infos"], f"info file {path}, infos", _legacy_record)
 
 
-def _read_each(raw: list, where: str, parse) -> list[dict[str, Any]]:
-    """``parse(item, where)`` for each item of ``raw``; ``ValueError`` naming ``where[i]`` and a missing field."""
+def _read_each(raw: list, where: str, parse, per_item: Sequence[Any] | None = None) -> list[Any]:
+    """``parse(item, where[, per_item[i]])`` for each item of ``raw``; ``ValueError`` naming ``where[i]``
+    and what is malformed."""
     records = []
     for i, r in enumerate(raw):
         here = f"{where}[{i}]"
         if not isinstance(r, dict):
             raise ValueError(f"{here}: expected a dict, got a {type(r).__name__}")
         try:
-            records.append(parse(r, here))
+            records.append(parse(r, here) if per_item is None else parse(r, here, per_item[i]))
         except KeyError as exc:
             raise ValueError(f"{here}: missing field {exc.args[0]!r}") from None
         except (TypeError, IndexError, AttributeError) as exc:  # a field of the wrong type or shape

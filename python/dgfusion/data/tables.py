@@ -30,14 +30,6 @@ class Field:
     column: Callable[[list], bool]
 
 
-def _is_text(v: Any) -> bool:
-    return type(v) is str
-
-
-def _finite(values: list) -> bool:
-    return bool(np.isfinite(np.asarray(values, dtype=np.float64)).all())
-
-
 def _numbers(n: int, nonzero: bool = False) -> Field:
     """``n`` finite numbers per value (``n = 0``: one number, not a list); ``nonzero``: not all 0."""
 
@@ -50,14 +42,13 @@ def _numbers(n: int, nonzero: bool = False) -> Field:
         return "a zero quaternion is not a rotation" if nonzero and not any(items) else None
 
     def column(values: list) -> bool:
-        if n == 0:
-            return all(type(v) in _REAL for v in values) and _finite(values)
-        if not all(type(v) is list and len(v) == n for v in values):
+        if n and not all(type(v) is list and len(v) == n for v in values):
             return False
-        flat = [x for v in values for x in v]
-        if not all(type(x) in _REAL for x in flat) or not _finite(flat):
+        flat = [x for v in values for x in v] if n else values
+        if not all(type(x) in _REAL for x in flat):
             return False
-        return not nonzero or bool(np.asarray(flat, dtype=np.float64).reshape(-1, n).any(axis=1).all())
+        array = np.asarray(flat, dtype=np.float64)
+        return bool(np.isfinite(array).all()) and (not nonzero or bool(array.reshape(-1, n).any(axis=1).all()))
 
     return Field(one, column)
 
@@ -72,7 +63,7 @@ def _tokens_of(v: Any) -> bool:
 
 def _intrinsic(v: Any) -> str | None:
     # Cameras have a 3 x 3 matrix; LiDAR and radar an empty list.
-    if v == [] or (isinstance(v, list) and len(v) == 3 and all(_numbers(3).one(row) is None for row in v)):
+    if v == [] or (isinstance(v, list) and len(v) == 3 and all(V3.one(row) is None for row in v)):
         return None
     return "expected a 3 x 3 matrix or []"
 
@@ -135,10 +126,16 @@ def _column_ok(records: list[dict], name: str, field: Field) -> bool:
     return field.column(values)
 
 
+def check_loaded_tables(nusc: Any, table_dir: Path) -> None:
+    """Checks the tables of :data:`SCHEMA` as the devkit loaded them (``nusc.<table>``)."""
+    for table in SCHEMA:
+        check_records(table, getattr(nusc, table), str(_table_path(table_dir, table)))
+
+
 def check_table_files(table_dir: Path) -> None:
     """Parses and checks every table of :data:`SCHEMA` present in ``table_dir`` (the slow path, for errors)."""
     for table in SCHEMA:
-        path = table_dir / f"{table}.json"
+        path = _table_path(table_dir, table)
         if not path.is_file():
             continue
         try:
@@ -146,6 +143,10 @@ def check_table_files(table_dir: Path) -> None:
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ValueError(f"{path}: not valid JSON ({exc})") from None
         check_records(table, records, str(path))
+
+
+def _table_path(table_dir: Path, table: str) -> Path:
+    return table_dir / f"{table}.json"
 
 
 def _name(record: dict) -> str:
