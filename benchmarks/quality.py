@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 import shutil
@@ -65,6 +66,7 @@ class StudySettings:
     batch_size: int = 1
     gamma: float = 0.3
     eta: float = 0.3
+    proposal_loss_weight: float | None = None  # lambda_2 = lambda_3; None: the config's (the paper's 1e-4)
     seeds: tuple[int, ...] = (0, 1, 2)
     ablate: tuple[str, ...] = ()
     on: str = "eval"
@@ -88,6 +90,9 @@ class Variant:
 
 def variants(s: StudySettings) -> list[Variant]:
     dg = {"dgfusion": {"gamma": s.gamma, "eta": s.eta}}
+    if s.proposal_loss_weight is not None:
+        w = s.proposal_loss_weight
+        dg["dgfusion"]["loss_weights"] = [0.99, w, w, 1.0e-2]
     rows = [Variant("BEVFusion", "bevfusion_small"), Variant("DGFusion", "dgfusion_small", dg)]
     ablated = {"pgie": ("w/o PGIE", {"use_pgie": False}), "igpe": ("w/o IGPE", {"use_igpe": False})}
     for key in s.ablate:
@@ -125,39 +130,47 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             raise SystemExit(f"--ablate: unknown module(s) {sorted(unknown)} (choose from pgie, igpe)")
         s.ablate = tuple(args.ablate.split(","))
+    for name in ("gamma", "eta", "proposal_loss_weight", "stage1_steps", "stage2_steps"):
+        if getattr(args, name) is not None:
+            setattr(s, name, getattr(args, name))
     s.on, s.eval_split = args.on, args.eval_split
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    result = run_study(s, out, train_data=args.train_data, dev_data=args.dev_data, eval_data=args.eval_data)
+    result = run_study(s, out, train_data=args.train_data, dev_data=args.dev_data, eval_data=args.eval_data,
+                       work=Path(args.work).resolve() if args.work else None)
     print(f"report: {out / 'report.md'}")
     return 0 if result else 1
 
 
-def run_study(s: StudySettings, out: Path, *, train_data=None, dev_data=None, eval_data=None) -> dict:
+def run_study(s: StudySettings, out: Path, *, train_data=None, dev_data=None, eval_data=None,
+              work: Path | None = None) -> dict:
+    """``work`` (default ``out``) holds the data made here and the training runs; studies that share it
+    (a dev-set choice, then the evaluation) reuse every run whose config, data and start are the same."""
+    work = work or out
     rows = variants(s)
     clock = Clock(units=3 + 1 + 2 * len(rows) * len(s.seeds))
     roots = {
-        "train": _data(out / "data" / "train", train_data, s.train_scenes, s, s.data_seeds[0], clock),
-        "dev": _data(out / "data" / "dev", dev_data, s.eval_scenes, s, s.data_seeds[1], clock),
-        "eval": _data(out / "data" / "eval", eval_data, s.eval_scenes, s, s.data_seeds[2], clock),
+        "train": _data(work / "data" / "train", train_data, s.train_scenes, s, s.data_seeds[0], clock),
+        "dev": _data(work / "data" / "dev", dev_data, s.eval_scenes, s, s.data_seeds[1], clock),
+        "eval": _data(work / "data" / "eval", eval_data, s.eval_scenes, s, s.data_seeds[2], clock),
     }
     given = {"dev": dev_data, "eval": eval_data}[s.on]
     split = s.eval_split or ("val" if given else "train")
     _gt_database(roots["train"])
     clock.line(f"stage 1: transfusion_l_small, {s.stage1_steps} steps")
-    stage1 = _train(out / "runs" / "stage1", "transfusion_l_small", {}, roots["train"], s.stage1_steps, s.stage1_lr,
+    stage1 = _train(work / "runs", "stage1", "transfusion_l_small", {}, roots["train"], s.stage1_steps, s.stage1_lr,
                     seed=0, s=s)
     clock.tick()
     runs: dict[str, dict[int, dict]] = {v.name: {} for v in rows}
     for seed in s.seeds:
         for v in rows:
             clock.line(f"stage 2: {v.name}, seed {seed}, {s.stage2_steps} steps from stage 1")
-            work = out / "runs" / f"{_slug(v.name)}_seed{seed}"
-            ckpt = _train(work, v.base, v.overrides, roots["train"], s.stage2_steps, s.stage2_lr, seed=seed, s=s,
-                          init_from=stage1)
+            ckpt = _train(work / "runs", f"{_slug(v.name)}_seed{seed}", v.base, v.overrides, roots["train"],
+                          s.stage2_steps, s.stage2_lr, seed=seed, s=s, init_from=stage1)
             clock.tick()
             clock.line(f"evaluate {v.name}, seed {seed}, on the {s.on} set")
-            runs[v.name][seed] = _evaluate(work, ckpt, roots[s.on], split, out / "eval" / f"{_slug(v.name)}_seed{seed}")
+            runs[v.name][seed] = _evaluate(ckpt.parent.parent, ckpt, roots[s.on], split,
+                                           out / "eval" / f"{_slug(v.name)}_seed{seed}")
             clock.tick()
     result = {"settings": dataclasses.asdict(s), "settings_note": SETTINGS_NOTE,
               "data": {k: str(v) for k, v in roots.items()}, "stage1_checkpoint": str(stage1),
@@ -198,24 +211,29 @@ def _gt_database(data_root: Path) -> None:
     create_gt_database(data_root, split="train", num_sweeps=sweeps, progress=False)
 
 
-def _train(work: Path, base: str, overrides: dict, data_root: Path, steps: int, lr: float, *, seed: int,
+def _train(runs: Path, name: str, base: str, overrides: dict, data_root: Path, steps: int, lr: float, *, seed: int,
            s: StudySettings, init_from: Path | None = None) -> Path:
     """Trains one model (``dgfusion train CONFIG --init-from``); returns its last checkpoint.
 
-    A finished run (``work/done``) is reused, so an interrupted study continues where it stopped."""
+    The run lives in ``runs/NAME-HASH``, the hash of its config, data and start, so a finished run
+    (``done``) is reused only for the same training: an interrupted study continues where it stopped,
+    and a study on another evaluation set or with other settings shares what it can."""
     from dgfusion.config import load_config
     from dgfusion.engine.train import train
 
+    cfg = {"base": base, **overrides}
+    cfg["train"] = {**cfg.get("train", {}), "max_steps": steps, "lr": lr, "warmup_steps": s.warmup_steps,
+                    "seed": seed, "batch_size": s.batch_size, "log_interval": 10}
+    cfg["data"] = {**cfg.get("data", {}), "num_workers": 0}
+    text = yaml.safe_dump(cfg)
+    key = hashlib.sha256(f"{text}\n{data_root}\n{init_from}".encode()).hexdigest()[:10]
+    work = runs / f"{name}-{key}"
     if (work / "done").is_file():
         return (work / "run" / "latest.pth").resolve()
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
-    cfg = {"base": base, **overrides}
-    cfg["train"] = {**cfg.get("train", {}), "max_steps": steps, "lr": lr, "warmup_steps": s.warmup_steps,
-                    "seed": seed, "batch_size": s.batch_size, "log_interval": 10}
-    cfg["data"] = {**cfg.get("data", {}), "num_workers": 0}
-    (work / "config_in.yaml").write_text(yaml.safe_dump(cfg))
+    (work / "config_in.yaml").write_text(text)
     # epochs only bounds the run: train.max_steps ends it and sets the schedule
     result = train(load_config(work / "config_in.yaml"), data_root, work / "run", split="train", epochs=10_000,
                    device="cpu", progress=False, init_from=init_from)
@@ -366,6 +384,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--train-data", help="an existing nuScenes-format root for training")
     p.add_argument("--dev-data", help="an existing root for the development set")
     p.add_argument("--eval-data", help="an existing root for the evaluation set")
+    p.add_argument("--work", help="folder of the data made here and the training runs, shared by studies (default: --out)")
+    p.add_argument("--gamma", type=float, help=f"proposal score threshold (default: {StudySettings.gamma})")
+    p.add_argument("--eta", type=float, help=f"EIP BEV-IoU threshold (default: {StudySettings.eta})")
+    p.add_argument("--proposal-loss-weight", type=float,
+                   help="lambda_2 = lambda_3, the proposal heads' loss weights (default: the config's)")
+    p.add_argument("--stage1-steps", type=int, help=f"default: {StudySettings.stage1_steps}")
+    p.add_argument("--stage2-steps", type=int, help=f"default: {StudySettings.stage2_steps}")
     return p
 
 
