@@ -67,6 +67,7 @@ class StudySettings:
     gamma: float = 0.3
     eta: float = 0.3
     proposal_loss_weight: float | None = None  # lambda_2 = lambda_3; None: the config's (the paper's 1e-4)
+    depth_hints: bool = False  # stage 2 of both models: LiDAR depth into the camera depth net (DepthLSS)
     seeds: tuple[int, ...] = (0, 1, 2)
     ablate: tuple[str, ...] = ()
     on: str = "eval"
@@ -89,18 +90,21 @@ class Variant:
 
 
 def variants(s: StudySettings) -> list[Variant]:
-    dg = {"dgfusion": {"gamma": s.gamma, "eta": s.eta}}
+    shared = {"camera": {"use_depth_hints": True}} if s.depth_hints else {}
+    dg = {"gamma": s.gamma, "eta": s.eta}
     if s.proposal_loss_weight is not None:
-        w = s.proposal_loss_weight
-        dg["dgfusion"]["loss_weights"] = [0.99, w, w, 1.0e-2]
-    rows = [Variant("BEVFusion", "bevfusion_small"), Variant("DGFusion", "dgfusion_small", dg)]
-    ablated = {"pgie": ("w/o PGIE", {"use_pgie": False}), "igpe": ("w/o IGPE", {"use_igpe": False})}
-    for key in s.ablate:
-        label, off = ablated[key]
-        rows.append(Variant(f"DGFusion {label}", "dgfusion_small", {"dgfusion": {**dg["dgfusion"], **off}}))
+        dg["loss_weights"] = [0.99, s.proposal_loss_weight, s.proposal_loss_weight, 1.0e-2]
+
+    def dgfusion(name: str, **off: bool) -> Variant:
+        return Variant(name, "dgfusion_small", {**shared, "dgfusion": {**dg, **off}})
+
+    rows = [Variant("BEVFusion", "bevfusion_small", dict(shared)), dgfusion("DGFusion")]
+    if "pgie" in s.ablate:
+        rows.append(dgfusion("DGFusion w/o PGIE", use_pgie=False))
+    if "igpe" in s.ablate:
+        rows.append(dgfusion("DGFusion w/o IGPE", use_igpe=False))
     if set(s.ablate) >= {"pgie", "igpe"}:
-        rows.append(Variant("DGFusion w/o PGIE, IGPE", "dgfusion_small",
-                            {"dgfusion": {**dg["dgfusion"], "use_pgie": False, "use_igpe": False}}))
+        rows.append(dgfusion("DGFusion w/o PGIE, IGPE", use_pgie=False, use_igpe=False))
     return rows
 
 
@@ -130,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         if unknown:
             raise SystemExit(f"--ablate: unknown module(s) {sorted(unknown)} (choose from pgie, igpe)")
         s.ablate = tuple(args.ablate.split(","))
+    s.depth_hints = s.depth_hints or args.depth_hints
     for name in ("gamma", "eta", "proposal_loss_weight", "stage1_steps", "stage2_steps"):
         if getattr(args, name) is not None:
             setattr(s, name, getattr(args, name))
@@ -389,6 +394,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eta", type=float, help=f"EIP BEV-IoU threshold (default: {StudySettings.eta})")
     p.add_argument("--proposal-loss-weight", type=float,
                    help="lambda_2 = lambda_3, the proposal heads' loss weights (default: the config's)")
+    p.add_argument("--depth-hints", action="store_true",
+                   help="stage 2 of both models with camera.use_depth_hints (LiDAR depth into the camera depth net)")
     p.add_argument("--stage1-steps", type=int, help=f"default: {StudySettings.stage1_steps}")
     p.add_argument("--stage2-steps", type=int, help=f"default: {StudySettings.stage2_steps}")
     return p
