@@ -1,6 +1,6 @@
 """Does DGFusion detect hard instances better than BEVFusion? The paper's protocol at CPU scale.
 
-    python benchmarks/quality.py [--out quality_out] [--quick] [--seeds 0,1,2] [--ablate pgie,igpe]
+    python benchmarks/quality.py [--out quality_out] [--quick] [--seeds 0,1,2] [--ablate pgie,igpe|none]
                                  [--train-data ROOT] [--dev-data ROOT] [--eval-data ROOT] [--on dev|eval]
 
 1. Data: a training set, a development set and an evaluation set from three generator
@@ -8,8 +8,8 @@
    nuScenes-format roots instead, real data included).
 2. Stage 1: ``transfusion_l_small`` (LiDAR only) on the training set.
 3. Stage 2: ``bevfusion_small`` and ``dgfusion_small`` initialised from the same stage-1
-   checkpoint (``--init-from``), the same steps, each seed of ``--seeds``. ``--ablate
-   pgie,igpe`` adds DGFusion without PGIE, without IGPE and without both: the last keeps
+   checkpoint (``--init-from``), the same steps, each seed of ``--seeds``; by default
+   (``--ablate pgie,igpe``) also DGFusion without PGIE, without IGPE and without both: the last keeps
    the instance proposal heads and their losses but enhances nothing, which separates
    the heads' extra supervision of F_L and F_C' from the dual-guided modules.
 4. Evaluation on ``--on`` (``eval`` by default; ``dev`` is where settings are chosen):
@@ -40,19 +40,25 @@ from typing import Any
 
 import yaml
 
-# What the report says of the settings. They are first guesses, not yet chosen on the development set:
-# the choice is a run of this script with --on dev, and this note changes with it.
+# Why the settings are what they are: chosen on the development set (generator seed 200; seed 0 of each
+# candidate; `--on dev`), never on the evaluation set. The candidates and their dev-set figures are in
+# benchmarks/quality_dev.md.
 SETTINGS_NOTE = (
-    "Settings are first guesses, not yet chosen on the development set (choose them with --on dev, never on "
-    "the evaluation set): the stage lengths fit the 60-minute budget on 2 CPU cores; the learning rates are "
-    "the short-schedule ones of the demo (stage 2 lower, as it starts from a trained LiDAR branch); gamma and "
-    "eta are lowered from the paper's 0.7, since proposals of a CPU-scale model score lower and overlap less."
+    "Settings chosen on the development set (its own generator seed, seed 0 of each candidate), never on the "
+    "evaluation set; the rule, fixed before the runs: the highest DGFusion dev mAP, and among candidates within "
+    "0.5 mAP of it the one whose instance modules are most active. Stage lengths fit 60 minutes on 2 CPU cores; "
+    "learning rates are the demo's short-schedule ones. Stage 2 of both models uses the camera depth hints of "
+    "DepthLSS (as the paper-scale configs do): without them the camera proposals of the small config lie within "
+    "5 m of the ego vehicle (the LSS depth is not learnt in 450 steps), so no camera proposal overlaps a LiDAR "
+    "one and DIPM forms no pair. gamma = eta = 0.1: at 0.3 (and 0.2) about 0-3 proposals per modality pass and "
+    "no pair forms on the dev set; at 0.1 EIP is non-empty in 83% of dev samples. lambda_2 = lambda_3 stay the "
+    "paper's 1e-4 (0.01 and 1 gave fewer confident proposals, 1 a loss dominated by the proposal heads)."
 )
 
 
 @dataclass
 class StudySettings:
-    """What the study runs; the defaults are sized for 60 minutes on 2 CPU cores (not yet timed end to end)."""
+    """What the study runs; the defaults (see ``SETTINGS_NOTE``) are sized for 60 minutes on 2 CPU cores."""
 
     train_scenes: int = 10
     eval_scenes: int = 10
@@ -64,12 +70,12 @@ class StudySettings:
     stage2_lr: float = 1.0e-3
     warmup_steps: int = 20
     batch_size: int = 1
-    gamma: float = 0.3
-    eta: float = 0.3
+    gamma: float = 0.1
+    eta: float = 0.1
     proposal_loss_weight: float | None = None  # lambda_2 = lambda_3; None: the config's (the paper's 1e-4)
-    depth_hints: bool = False  # stage 2 of both models: LiDAR depth into the camera depth net (DepthLSS)
+    depth_hints: bool = True  # stage 2 of both models: LiDAR depth into the camera depth net (DepthLSS)
     seeds: tuple[int, ...] = (0, 1, 2)
-    ablate: tuple[str, ...] = ()
+    ablate: tuple[str, ...] = ("pgie", "igpe")  # the paper's Table 8 rows: w/o PGIE, w/o IGPE, w/o both
     on: str = "eval"
     eval_split: str | None = None  # None: "train" of a set made here (never trained on), "val" of a given root
 
@@ -77,7 +83,7 @@ class StudySettings:
     def quick(cls) -> "StudySettings":
         """A few minutes: tiny data and a few steps (the pipeline, not the effect)."""
         return cls(train_scenes=2, eval_scenes=2, samples_per_scene=2, stage1_steps=4, stage2_steps=3,
-                   warmup_steps=1, seeds=(0, 1))
+                   warmup_steps=1, seeds=(0, 1), ablate=())
 
 
 @dataclass
@@ -130,12 +136,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.seeds:
         s.seeds = tuple(int(v) for v in args.seeds.split(","))
     if args.ablate:
-        unknown = set(args.ablate.split(",")) - {"pgie", "igpe"}
+        s.ablate = () if args.ablate == "none" else tuple(args.ablate.split(","))
+        unknown = set(s.ablate) - {"pgie", "igpe"}
         if unknown:
-            raise SystemExit(f"--ablate: unknown module(s) {sorted(unknown)} (choose from pgie, igpe)")
-        s.ablate = tuple(args.ablate.split(","))
-    s.depth_hints = s.depth_hints or args.depth_hints
-    for name in ("gamma", "eta", "proposal_loss_weight", "stage1_steps", "stage2_steps"):
+            raise SystemExit(f"--ablate: unknown module(s) {sorted(unknown)} (choose from pgie, igpe, or none)")
+    for name in ("depth_hints", "gamma", "eta", "proposal_loss_weight", "stage1_steps", "stage2_steps"):
         if getattr(args, name) is not None:
             setattr(s, name, getattr(args, name))
     s.on, s.eval_split = args.on, args.eval_split
@@ -383,7 +388,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="quality_out", help="output folder (default: quality_out)")
     p.add_argument("--quick", action="store_true", help="tiny data and a few steps (minutes)")
     p.add_argument("--seeds", help="comma-separated stage-2 seeds (default: 0,1,2)")
-    p.add_argument("--ablate", help="comma-separated modules to ablate: pgie,igpe (adds the paper's Table 8 rows)")
+    p.add_argument("--ablate", help="comma-separated modules to ablate, adding the paper's Table 8 rows (default: "
+                   "pgie,igpe: w/o PGIE, w/o IGPE, w/o both), or none")
     p.add_argument("--on", choices=("dev", "eval"), default="eval", help="the set evaluated (choose settings on dev)")
     p.add_argument("--eval-split", help="split of the evaluated set (default: train of a set made here, val of a given root)")
     p.add_argument("--train-data", help="an existing nuScenes-format root for training")
@@ -394,8 +400,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--eta", type=float, help=f"EIP BEV-IoU threshold (default: {StudySettings.eta})")
     p.add_argument("--proposal-loss-weight", type=float,
                    help="lambda_2 = lambda_3, the proposal heads' loss weights (default: the config's)")
-    p.add_argument("--depth-hints", action="store_true",
-                   help="stage 2 of both models with camera.use_depth_hints (LiDAR depth into the camera depth net)")
+    p.add_argument("--depth-hints", action=argparse.BooleanOptionalAction, default=None,
+                   help="stage 2 of both models with camera.use_depth_hints, LiDAR depth into the camera depth net "
+                   "(default: on)")
     p.add_argument("--stage1-steps", type=int, help=f"default: {StudySettings.stage1_steps}")
     p.add_argument("--stage2-steps", type=int, help=f"default: {StudySettings.stage2_steps}")
     return p
