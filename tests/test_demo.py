@@ -71,3 +71,18 @@ def test_sizes_given_with_quick_are_kept():
     assert (s.scenes, s.steps, s.samples_per_scene) == (3, quick.steps, quick.samples_per_scene)
     s = settings_from(parser.parse_args(["--steps", "7", "--time-budget", "60"]))
     assert (s.steps, s.scenes, s.time_budget) == (7, full.scenes, 60.0)
+
+
+def test_stage_two_configs_take_the_study_settings():
+    # the demo's DGFusion uses the thresholds and camera depth hints chosen on the study's dev set,
+    # its BEVFusion the same camera; stage 1 has no camera to change
+    from dgfusion.configs import get_config
+    from dgfusion.tools.demo import DemoSettings, _demo_config
+
+    s = DemoSettings()
+    dg = _demo_config(get_config("dgfusion_small"), s)
+    assert (dg.dgfusion.gamma, dg.dgfusion.eta, dg.camera.use_depth_hints) == (s.gamma, s.eta, True)
+    assert _demo_config(get_config("bevfusion_small"), s).camera.use_depth_hints is True
+    assert _demo_config(get_config("transfusion_l_small"), s).camera is None
+    off = _demo_config(get_config("bevfusion_small"), DemoSettings(depth_hints=False))
+    assert off.camera.use_depth_hints is False

@@ -16,9 +16,10 @@ resumes the last checkpoint exactly, on the full schedule of ``steps``), so both
 have the same number of steps; when the next round would not fit the time budget
 (``--time-budget``, default 9 minutes, minus a reserve for stages 4-7) training
 stops early for both and the report says so. DGFusion runs with the demo's ``gamma``
-and ``eta`` (lower than the paper's 0.7: proposals of a model trained for minutes score
-lower and overlap less), so its instance modules have pairs to work on; the report
-gives how often they had. The model numbers after so few steps show the pipeline
+and ``eta`` (0.1, far below the paper's 0.7: proposals of a model trained for minutes score
+lower and overlap less), and the camera branch of both models takes LiDAR depth hints
+(without them its BEV map does not learn depth in minutes, and no camera proposal meets a
+LiDAR one), so its instance modules have pairs to work on; the report gives how often they had. The model numbers after so few steps show the pipeline
 working, not the paper's accuracy. Each stage prints a ``[k/7]`` line with the elapsed
 time; training and inference show progress bars.
 """
@@ -56,8 +57,11 @@ class DemoSettings:
     batch_size: int = 1
     lr: float = 2.0e-3
     warmup_steps: int = 5
-    gamma: float = 0.3  # DGFusion's proposal score threshold in the demo (the paper: 0.7)
-    eta: float = 0.3  # and its EIP IoU threshold (the paper: 0.7)
+    # DGFusion's proposal score and EIP IoU thresholds (the paper: 0.7), and the camera depth hints of
+    # stage 2 (both models): the CPU-scale settings that benchmarks/quality.py chose on its development set
+    gamma: float = 0.1
+    eta: float = 0.1
+    depth_hints: bool = True
     profile_repeats: int = 11  # medians of 11: a few seconds, steadier on a busy machine
     profile_warmup: int = 2
     seed: int = 0
@@ -153,13 +157,15 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None) -> Path:
 
 def _demo_config(cfg, s: DemoSettings, steps: int | None = None):
     """The named config with the demo's short schedule (a higher lr and a short warm-up for few
-    steps) and, for DGFusion, the demo's gamma and eta."""
+    steps), the camera depth hints of stage 2 and, for DGFusion, the demo's gamma and eta."""
     from dgfusion.config import merge
 
     over = {"train": {
         "max_steps": steps or s.steps, "batch_size": s.batch_size, "lr": s.lr, "warmup_steps": s.warmup_steps,
         "seed": s.seed, "log_interval": 1,
     }, "data": {"num_workers": 0}}
+    if cfg.camera is not None and s.depth_hints:
+        over["camera"] = {"use_depth_hints": True}
     if cfg.dgfusion is not None:
         over["dgfusion"] = {"gamma": s.gamma, "eta": s.eta}
     return merge(cfg, over)
@@ -321,7 +327,8 @@ def _write_report(out: Path, s: DemoSettings, infos: dict, trained: dict, evals:
             f"{trained[STAGE1]['steps']} steps; both models then started from its LiDAR encoder, BEV backbone and "
             f"head (`--init-from`) and trained {trained[a]['steps']} steps{stopped} (batch {s.batch_size}, "
             f"lr {s.lr:g}, warm-up {s.warmup_steps} steps, over {s.steps} steps) from the "
-            f"same seed on the same samples; DGFusion with gamma {s.gamma:g} and eta {s.eta:g} (the paper: 0.7). "
+            f"same seed on the same samples{' with camera depth hints' if s.depth_hints else ''}; DGFusion with gamma "
+            f"{s.gamma:g} and eta {s.eta:g} (the paper: 0.7). "
             "After so few steps the numbers show the pipeline working, not the "
             "paper's accuracy.\n\n" + "\n".join(train_rows)
         )),
