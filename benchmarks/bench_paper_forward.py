@@ -71,13 +71,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     from dgfusion import ops
-    from dgfusion.configs import get_config
+    from dgfusion.config import get_config
     from dgfusion.models import build_detector
 
     torch.set_num_threads(args.threads)
     ops.set_num_threads(args.threads)
     cfg = get_config(args.config)
-    model = build_detector(cfg).eval()
+    model = build_detector(cfg.model).eval()
     batch = batch_for(cfg)
     stages: dict[str, float] = {}
 

@@ -32,8 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dgfusion.config import DetectorConfig, merge
-from dgfusion.configs import get_config
+from dgfusion.config import DetectorConfig, get_config, merge
 from dgfusion.data.infos import create_infos
 from dgfusion.data.synthetic import make_dataset
 from dgfusion.engine.data import build_dataset
@@ -106,7 +105,7 @@ def train_and_eval(
 ) -> dict:
     """Fits ``cfg`` on ``train_records``, evaluates on ``eval_records``; returns losses, mAP, NDS, time."""
     torch.manual_seed(cfg.train.seed)
-    model = build_detector(cfg)
+    model = build_detector(cfg.model)
     res = train(model, cfg, data_root, train_records, work)
     res.update(evaluate(model, cfg, data_root, eval_records, eval_set, work)[0])
     return res
@@ -156,7 +155,7 @@ def camera_only(out: Path, steps: int) -> dict:
     eval_records = create_infos(eval_root, "v1.0-mini", "train")  # unseen: every sample of another seed's train split
     cfg = short_config(steps)
     torch.manual_seed(cfg.train.seed)
-    model = CameraOnlyBEVFusion(cfg)
+    model = CameraOnlyBEVFusion(cfg.model)
     eval_ds = build_dataset(cfg, eval_root, eval_records, split="mini_train", training=False)
     energy_init = [camera_energy(model, eval_ds[i]) for i in range(len(eval_ds))]
     res = train(model, cfg, train_root, create_infos(train_root, "v1.0-mini", "train"), out / "work_camera")

@@ -213,7 +213,7 @@ def _spconv_parity() -> dict[str, float]:
 def step_train(ctx: Context, config: str) -> dict[str, Any]:
     import torch
 
-    from dgfusion.configs import get_config
+    from dgfusion.config import get_config
     from dgfusion.engine.train import train
 
     cfg = get_config(config)
@@ -242,7 +242,7 @@ def _small_checkpoint(ctx: Context) -> Path:
 
 
 def step_evaluate(ctx: Context) -> dict[str, Any]:
-    from dgfusion.configs import get_config
+    from dgfusion.config import get_config
     from dgfusion.engine.evaluate import evaluate
 
     summary = evaluate(get_config("dgfusion_small"), _small_checkpoint(ctx), ctx.data(), out_dir=ctx.out / "eval",
@@ -253,7 +253,7 @@ def step_evaluate(ctx: Context) -> dict[str, Any]:
 
 
 def step_predict(ctx: Context) -> dict[str, Any]:
-    from dgfusion.configs import get_config
+    from dgfusion.config import get_config
     from dgfusion.engine.predict import predict
 
     dets = predict(get_config("dgfusion_small"), _small_checkpoint(ctx), ctx.data(), split="val", device=ctx.device)

@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     # One thread: spconv 2.3.8's CPU SparseConv3d (stride 2) differs from run to run with more
     # (up to 1e-2 on these inputs), for OpenPCDet's model as for ours.
     torch.set_num_threads(1)
-    from dgfusion.configs import get_config
+    from dgfusion.config import get_config
     from dgfusion.engine.convert import convert_state_dict
     from dgfusion.models import build_detector
 
@@ -136,7 +136,7 @@ def main(argv=None) -> int:
         randomise_norms(m, seed=1)
         theirs_models[name] = m
     torch.manual_seed(0)
-    ours = build_detector(get_config("bevfusion_paper")).eval()
+    ours = build_detector(get_config("bevfusion_paper").model).eval()
     tf = theirs_models["transfusion_lidar"]
     conv = convert_state_dict(tf.state_dict(), ours, where="OpenPCDet TransFusion-L")
     assert not conv.unmapped, conv.unmapped

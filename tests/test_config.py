@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from dgfusion.config import DetectorConfig, from_dict, load_config, merge, save_config, to_dict
-from dgfusion.configs import NAMED_CONFIGS, get_config
+from dgfusion.config import NAMED_CONFIGS, DetectorConfig, from_dict, get_config, load_config, merge, save_config, to_dict
 
 
 @pytest.mark.parametrize("name", sorted(NAMED_CONFIGS))
@@ -89,3 +88,56 @@ def test_backbone_kwargs_that_do_not_fit_are_named():
         ImageBackbone("resnet10t", (2, 3, 4), (64, 176), kwargs={"foo": 1})
     with pytest.raises(ValueError, match=r"camera\.out_indices \(9,\)"):
         ImageBackbone("resnet10t", (9,), (64, 176))
+
+
+def test_old_import_paths_give_the_same_objects():
+    """``dgfusion.configs`` and the old homes of what the config checks need re-export the new objects."""
+    import dgfusion.config as package
+    import dgfusion.configs as old_presets
+    from dgfusion.config import detector, presets, schema
+    from dgfusion.models import config as model_config
+    from dgfusion.models.camera import swin
+    from dgfusion.models.lidar import voxelnet
+
+    for name in old_presets.__all__:
+        assert getattr(old_presets, name) is getattr(package, name), name
+    assert old_presets.get_config is presets.get_config and old_presets.load_config is presets.load_config
+    assert package.DetectorConfig is detector.DetectorConfig and package.merge is schema.merge
+    assert swin.OWN_BACKBONES is model_config.OWN_BACKBONES and swin.SwinSpec is model_config.SwinSpec
+    assert voxelnet.compressed_height is model_config.compressed_height
+
+
+def _dgfusion_imports(path) -> set[str]:
+    """Every ``dgfusion...`` module a source file imports, function-level imports included."""
+    import ast
+
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            found.add(node.module)
+        elif isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+    return {m for m in found if m == "dgfusion" or m.startswith("dgfusion.")}
+
+
+def test_config_imports_flow_one_way():
+    """The schema and the stage configs import only low layers; the models never the detector config.
+
+    Not even ``dgfusion.config.schema`` for a stage config: importing it runs the package's
+    ``__init__``, which imports the detector config and so the stage config itself."""
+    from pathlib import Path
+
+    import dgfusion
+
+    root = Path(dgfusion.__file__).parent
+    low = {"dgfusion.checks", "dgfusion.conventions"}
+    assert _dgfusion_imports(root / "config" / "schema.py") <= low
+    stage_configs = [p for p in root.rglob("config.py") if p.parent != root / "config"]
+    assert len(stage_configs) >= 4
+    for path in stage_configs:
+        for module in _dgfusion_imports(path):
+            is_stage_config = module.endswith(".config") and module != "dgfusion.config"
+            assert module in low or is_stage_config, (path, module)
+    for path in (root / "models").rglob("*.py"):
+        upward = [m for m in _dgfusion_imports(path) if m in ("dgfusion.config", "dgfusion.configs") or m.startswith("dgfusion.config.")]
+        assert not upward, (path, upward)

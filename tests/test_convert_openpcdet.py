@@ -14,7 +14,7 @@ import torch.nn.functional as F
 pytest.importorskip("spconv")
 
 from dgfusion.cli import main as cli_main  # noqa: E402
-from dgfusion.configs import get_config  # noqa: E402
+from dgfusion.config import get_config  # noqa: E402
 from dgfusion.engine.checkpoint import load_model_weights  # noqa: E402
 from dgfusion.engine.convert import check_complete, convert_state_dict, read_openpcdet  # noqa: E402
 from dgfusion.models import build_detector  # noqa: E402

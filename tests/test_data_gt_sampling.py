@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dgfusion import ops
-from dgfusion.configs import get_config
+from dgfusion.config import get_config
 from dgfusion.conventions import CLASS_TO_LABEL
 from dgfusion.data.config import GTSamplingConfig
 from dgfusion.data.gt_sampling import (

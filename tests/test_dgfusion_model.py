@@ -9,7 +9,7 @@ import pytest
 import torch
 from model_toys import make_batch, make_sample
 
-from dgfusion.configs import bevfusion_small, dgfusion_paper, dgfusion_small
+from dgfusion.config import bevfusion_small, dgfusion_paper, dgfusion_small
 from dgfusion.models import build_detector
 from dgfusion.models.bevfusion import BEVFusion
 from dgfusion.models.instance.dgfusion import INSTANCE_LOSS_KEYS, DGFusion
@@ -51,10 +51,10 @@ def test_training_step_with_empty_eip_weights_the_head_losses():
     """gamma 0.7 with untrained heads: no proposals, no pairs; the maps pass through
     unchanged, so the head losses are 0.99 x those of a BEVFusion with the same weights."""
     model = small().train()
-    baseline = BEVFusion(bevfusion_small()).train()
+    baseline = BEVFusion(bevfusion_small().model).train()
     missing, unexpected = baseline.load_state_dict(model.state_dict(), strict=False)
     assert not missing and all(k.split(".")[0] in ("ifg", "pgie", "igpe", "cos_loss") for k in unexpected)
-    batch = make_batch(model.cfg, batch_size=1, num_boxes=5)
+    batch = make_batch(dgfusion_small(), batch_size=1, num_boxes=5)
     torch.manual_seed(1)
     losses = model(batch)
     torch.manual_seed(1)
@@ -77,7 +77,7 @@ def test_training_step_with_empty_eip_weights_the_head_losses():
 @pytest.mark.slow
 def test_training_step_with_forced_eip_trains_every_module_and_records_matches():
     model = small(**FORCED).train()
-    batch = make_batch(model.cfg, batch_size=1, num_boxes=5)
+    batch = make_batch(dgfusion_small(), batch_size=1, num_boxes=5)
     losses = model(batch)
     (m,) = model.last_matches
     assert len(m.eip) > 0 and len(m.eip) + len(m.c_hip) > 0
@@ -97,7 +97,7 @@ def test_training_step_with_forced_eip_trains_every_module_and_records_matches()
 
 def test_enhance_with_pairs_changes_both_maps():
     model = small(**FORCED).train()
-    batch = make_batch(model.cfg, batch_size=2, num_boxes=3)
+    batch = make_batch(dgfusion_small(), batch_size=2, num_boxes=3)
     fl, fc = random_maps(model, 2)
     fl_out, fc_out, losses = model.enhance(fl, fc, batch)
     assert fl_out.shape == fl.shape and fc_out.shape == fc.shape
@@ -119,7 +119,7 @@ def test_ablation_switches():
         (dict(use_pgie=False, use_igpe=False), "both"),
     ):
         model = small(**FORCED, **overrides).train()
-        batch = batch or make_batch(model.cfg, batch_size=1, num_boxes=3)
+        batch = batch or make_batch(dgfusion_small(), batch_size=1, num_boxes=3)
         fl_fc = fl_fc or random_maps(model)
         fl, fc = fl_fc
         fl_out, fc_out, losses = model.enhance(fl, fc, batch)
@@ -137,7 +137,7 @@ def test_ablation_switches():
     assert not any(hasattr(model, name) for name in ("ifg", "pgie", "igpe", "cos_loss"))
     out = model.enhance(fl, fc, batch)
     assert out[0] is fl and out[1] is fc and out[2] == {}
-    assert sum(p.numel() for p in model.parameters()) == sum(p.numel() for p in BEVFusion(bevfusion_small()).parameters())
+    assert sum(p.numel() for p in model.parameters()) == sum(p.numel() for p in BEVFusion(bevfusion_small().model).parameters())
     # Key samples set the instance widths (and with them Point_Squeeze / Point_Excitation).
     c_l, c_c = model.cfg.lidar.out_channels, model.cfg.camera.out_channels
     for strategy, s in (("center", 1), ("center_vertices", 5), ("center_midpoints", 5), ("center_vertices_midpoints", 9)):
@@ -197,7 +197,7 @@ def test_configs_built_in_python_are_checked_like_yaml(field, value, match):
 
 def test_config_without_dgfusion_is_rejected():
     with pytest.raises(ValueError, match="cfg.dgfusion"):
-        DGFusion(bevfusion_small())
+        DGFusion(bevfusion_small().model)
 
 
 @pytest.mark.slow
@@ -205,9 +205,9 @@ def test_without_instance_match_the_loss_is_bevfusion_s_exactly():
     """``use_instance_match=False`` is BEVFusion: same modules, same loss terms, no lambda_1
     (a lambda_1 other than 1 makes a scaled copy detectable)."""
     model = small(use_instance_match=False, loss_weights=(0.5, 1e-4, 1e-4, 1e-2)).train()
-    baseline = BEVFusion(bevfusion_small()).train()
+    baseline = BEVFusion(bevfusion_small().model).train()
     baseline.load_state_dict(model.state_dict())  # strict: exactly BEVFusion's parameters and buffers
-    batch = make_batch(model.cfg, batch_size=1, num_boxes=5)
+    batch = make_batch(dgfusion_small(), batch_size=1, num_boxes=5)
     torch.manual_seed(1)
     losses = model(batch)
     torch.manual_seed(1)
@@ -224,7 +224,7 @@ def test_the_configured_grouping_decides_which_pairs_form():
     per_class, two_groups = tuple(range(10)), (0, 0, 0, 0, 0, 1, 1, 1, 1, 1)
     for grouping in ("none", per_class, two_groups):
         model = small(gamma=0.0, eta=0.0, grouping=grouping).train()
-        batch = batch or make_batch(model.cfg, batch_size=1, num_boxes=3)
+        batch = batch or make_batch(dgfusion_small(), batch_size=1, num_boxes=3)
         maps = maps or random_maps(model)
         model.enhance(*maps, batch)
         (m,) = model.last_matches

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dgfusion.configs import get_config
+from dgfusion.config import get_config
 from dgfusion.engine import checkpoint as ckpt_io
 from dgfusion.engine import init as init_mod
 from dgfusion.engine.init import init_from, register_state_dict_reader

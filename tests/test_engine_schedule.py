@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from dgfusion.configs import get_config
+from dgfusion.config import get_config
 from dgfusion.engine.optim import build_optimizer, build_scheduler
 
 MOMS = (0.9, 0.8052631)

@@ -35,7 +35,7 @@ def test_rates_and_means_by_hand():
 
 
 def test_only_dgfusion_with_instance_match_counts():
-    from dgfusion.configs import get_config
+    from dgfusion.config import get_config
     from dgfusion.models import build_detector
 
     assert has_instance_modules(build_detector(get_config("dgfusion_small")))

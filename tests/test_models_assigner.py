@@ -9,7 +9,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from dgfusion.configs import get_config
+from dgfusion.config import get_config
 from dgfusion.models.config import HeadConfig
 from dgfusion.models.heads.assigner import hungarian_assign
 

@@ -6,11 +6,9 @@ import pytest
 import torch
 from model_toys import make_batch, make_sample
 
-from dgfusion.config import DetectorConfig, from_dict, merge, to_dict
-from dgfusion.configs import bevfusion_paper, bevfusion_small
+from dgfusion.config import DetectorConfig, bevfusion_paper, bevfusion_small, check_detector_config, from_dict, merge, to_dict
 from dgfusion.conventions import BevGrid
 from dgfusion.models import BEVFusion, build_detector
-from dgfusion.models.config import check_detector_config
 from dgfusion.structures import Detections, collate
 
 
@@ -144,4 +142,16 @@ def test_inconsistent_configs_name_the_keys(override, keys):
     with pytest.raises(ValueError, match=keys.replace("[", r"\[").replace("]", r"\]")):
         check_detector_config(cfg)
     with pytest.raises(ValueError, match="config"):
+        BEVFusion(cfg.model)
+
+
+def test_detectors_take_the_model_parts_and_build_detector_the_whole_config_too():
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    from_parts = build_detector(cfg.model)
+    torch.manual_seed(0)
+    from_whole = build_detector(cfg)
+    assert from_parts.cfg == from_whole.cfg == cfg.model
+    assert all(torch.equal(a, b) for a, b in zip(from_parts.state_dict().values(), from_whole.state_dict().values()))
+    with pytest.raises(TypeError, match="ModelConfig"):
         BEVFusion(cfg)

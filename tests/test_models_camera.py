@@ -7,7 +7,7 @@ import math
 import torch
 from model_toys import camera_matrices, make_batch
 
-from dgfusion.configs import bevfusion_small
+from dgfusion.config import bevfusion_small
 from dgfusion.models.camera import CameraEncoder
 from dgfusion.models.camera.bev_pool import bev_pool
 from dgfusion.models.camera.lss import create_frustum, frustum_to_lidar, lidar_depth_maps

@@ -6,11 +6,10 @@ import pytest
 import torch
 from model_toys import make_batch, voxelize_reference
 
-from dgfusion.configs import bevfusion_small
-from dgfusion.models.config import LidarEncoderConfig
+from dgfusion.config import bevfusion_small
+from dgfusion.models.config import LidarEncoderConfig, compressed_height
 from dgfusion.models.lidar import build_lidar_encoder
 from dgfusion.models.lidar.pillars import decorate_pillar_points, scatter_to_bev
-from dgfusion.models.lidar.voxelnet import compressed_height
 
 
 def test_pillar_decorations_hand_computed():

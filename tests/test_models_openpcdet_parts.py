@@ -7,17 +7,17 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from dgfusion.configs import openpcdet_bev_backbone, openpcdet_lidar
+from dgfusion.config import openpcdet_bev_backbone, openpcdet_lidar
 from dgfusion.models.bev_backbone import SECONDFPN
 from dgfusion.models.camera.fpn import GeneralizedLSSFPN
 from dgfusion.models.camera.swin import (
-    OWN_BACKBONES,
     SwinTransformer,
     load_swin_weights,
     relative_position_index,
     timm_to_ours,
     unfold_order,
 )
+from dgfusion.models.config import OWN_BACKBONES
 from dgfusion.models.heads.transfusion import local_maxima
 
 
@@ -182,7 +182,7 @@ def test_camera_pretrained_path_builds_our_swin_with_the_files_weights(tmp_path,
 
 
 def test_paper_config_evaluates_images_at_openpcdets_resize():
-    from dgfusion.configs import bevfusion_paper, bevfusion_small
+    from dgfusion.config import bevfusion_paper, bevfusion_small
     from dgfusion.data.augment import sample_image_augmentation
 
     params = sample_image_augmentation((1600, 900), (256, 704), bevfusion_paper().data.augment, None)

@@ -80,7 +80,7 @@ def test_small_sequence_runs_end_to_end(tmp_path, monkeypatch, capsys):
 
 def test_lidar_only_checkpoint_predicts_profiles_and_draws(tmp_path, capsys):
     """The other commands take a TransFusion-L: predict, profile (alone, no baseline), visualize (no cameras)."""
-    from dgfusion.configs import get_config
+    from dgfusion.config import get_config
     from dgfusion.data.synthetic import make_dataset
     from dgfusion.engine.data import build_dataset
     from dgfusion.engine.train import fit

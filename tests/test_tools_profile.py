@@ -6,8 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from dgfusion.config import merge
-from dgfusion.configs import get_config
+from dgfusion.config import get_config, merge
 from dgfusion.structures import Sample
 from dgfusion.tools.profile import TOP_STAGES, StageTimer, profile_model, profile_pair, to_markdown
 

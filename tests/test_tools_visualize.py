@@ -129,7 +129,7 @@ def test_command_draws_curves_of_work_dirs(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def tiny_root(tmp_path_factory):
-    from dgfusion.configs import get_config
+    from dgfusion.config import get_config
     from dgfusion.data.synthetic import make_dataset
 
     h, w = get_config("dgfusion_small").data.image_size

@@ -9,6 +9,6 @@ Python API (each also a ``dgfusion`` sub-command):
 - ``dgfusion.engine.predict.predict(cfg, checkpoint, data_root, ...)``: boxes in the LiDAR
   frame for chosen samples.
 
-Nothing is imported here: ``dgfusion.config`` imports ``dgfusion.engine.config`` while it is
-itself being imported.
+Nothing is imported here: ``dgfusion.config.detector`` imports ``dgfusion.engine.config`` while
+it is itself being imported.
 """

@@ -172,14 +172,15 @@ def convert_checkpoint(
     model must be filled, unless ``allow_partial``: then the unmapped source keys and
     our keys left at their initial values are listed.
     """
-    from dgfusion.config import load_config, to_dict
+    from dgfusion.config.presets import load_config
+    from dgfusion.config.schema import to_dict
     from dgfusion.engine.checkpoint import FORMAT, save_checkpoint
     from dgfusion.models import build_detector
 
     cfg = load_config(config)
     state = read_openpcdet(src)  # before building the model: a bad file fails fast
     torch.manual_seed(0)
-    model = build_detector(cfg)
+    model = build_detector(cfg.model)
     conv = convert_state_dict(state, model, where=f"checkpoint {src}")
     if not allow_partial:
         check_complete(conv, src, cfg.name)

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from dgfusion.checks import require_dir, require_file
-from dgfusion.config import DetectorConfig
+from dgfusion.config.detector import DetectorConfig
 from dgfusion.fileio import remove_temporaries
 
 

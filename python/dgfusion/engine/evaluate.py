@@ -21,7 +21,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
-from dgfusion.config import DetectorConfig
+from dgfusion.config.detector import DetectorConfig
 from dgfusion.models.instance.activity import InstanceActivity, has_instance_modules
 from dgfusion.structures import Detections, collate
 
@@ -105,7 +105,7 @@ def load_detector(cfg: DetectorConfig, checkpoint: str | Path) -> nn.Module:
     from dgfusion.engine.checkpoint import load_model_weights
     from dgfusion.models import build_detector
 
-    model = build_detector(cfg)
+    model = build_detector(cfg.model)
     load_model_weights(model, checkpoint, cfg.name)
     return model
 

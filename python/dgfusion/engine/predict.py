@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 from typing import Any, Sequence
 
-from dgfusion.config import DetectorConfig
+from dgfusion.config.detector import DetectorConfig
 from dgfusion.conventions import CLASS_NAMES
 from dgfusion.structures import Detections
 

@@ -55,7 +55,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from dgfusion.checks import at_least
-from dgfusion.config import DetectorConfig, merge, save_config, to_dict
+from dgfusion.config.detector import DetectorConfig
+from dgfusion.config.schema import merge, save_config, to_dict
 from dgfusion.engine.config import TrainConfig
 from dgfusion.engine import checkpoint as ckpt_io
 from dgfusion.engine.distributed import (
@@ -587,7 +588,7 @@ def train(
             dataset = build_dataset(cfg, data_root, infos, split=split, training=True, work_dir=Path(work_dir))
         _set_fade(dataset, cfg, ctx.world_size)
         _seed_all(cfg.train.seed)  # identical initial weights on every rank
-        model = build_detector(cfg)
+        model = build_detector(cfg.model)
         records = []
         if init_from is not None:
             from dgfusion.engine.init import init_from as load_initial

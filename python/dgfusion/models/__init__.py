@@ -5,12 +5,18 @@ from __future__ import annotations
 from torch import nn
 
 from dgfusion.models.bevfusion import BEVFusion
+from dgfusion.models.config import ModelConfig
 from dgfusion.models.transfusion_l import TransFusionL
 
 
-def build_detector(cfg) -> nn.Module:
+def build_detector(cfg: ModelConfig) -> nn.Module:
     """TransFusion-L when ``cfg.camera`` is None, BEVFusion when ``cfg.dgfusion`` is None,
-    else DGFusion (imported lazily)."""
+    else DGFusion (imported lazily).
+
+    A ``DetectorConfig`` is taken too, as before the model took only its parts: its ``model``.
+    """
+    if not isinstance(cfg, ModelConfig):
+        cfg = cfg.model
     if cfg.camera is None:
         return TransFusionL(cfg)
     if cfg.dgfusion is None:
@@ -20,4 +26,4 @@ def build_detector(cfg) -> nn.Module:
     return DGFusion(cfg)
 
 
-__all__ = ["BEVFusion", "TransFusionL", "build_detector"]
+__all__ = ["BEVFusion", "ModelConfig", "TransFusionL", "build_detector"]

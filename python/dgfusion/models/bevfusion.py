@@ -8,7 +8,7 @@ sum(backbone.num_upsample_filters), H, W)``.
 
 Choices where the sources leave room: ``F_C`` is pooled on the LSS grid and
 downsampled onto the LiDAR grid (checked to coincide by
-:func:`~dgfusion.models.config.check_detector_config`); the fuser concatenates
+:func:`~dgfusion.models.config.check_model_config`); the fuser concatenates
 camera first (BEVFusion's order); the head works on that same grid (the SECONDFPN
 brings every stage back to stride 1), so ``bev_grid`` is the grid of ``F_L``,
 ``F_C`` and the head alike.
@@ -24,7 +24,7 @@ from torch import nn
 from dgfusion.conventions import BevGrid
 from dgfusion.models.bev_backbone import BevBackbone
 from dgfusion.models.camera import CameraEncoder
-from dgfusion.models.config import check_detector_config, lidar_bev_grid
+from dgfusion.models.config import ModelConfig, check_model_config, lidar_bev_grid
 from dgfusion.models.fuser import ConvFuser
 from dgfusion.models.heads import TransFusionHead
 from dgfusion.models.lidar import build_lidar_encoder
@@ -34,17 +34,17 @@ from dgfusion.structures import Batch, Detections
 class BEVFusion(nn.Module):
     """``forward(batch)``: weighted losses ``dict[str, Tensor]`` in training mode, ``list[Detections]`` in eval mode."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg: ModelConfig):
         super().__init__()
-        check_detector_config(cfg)
+        check_model_config(cfg)
         # A copy: the model must not change when the caller edits cfg for the next ablation.
         self.cfg = cfg = copy.deepcopy(cfg)
         self.bev_grid: BevGrid = lidar_bev_grid(cfg)
-        self.lidar_encoder = build_lidar_encoder(cfg.lidar, cfg.voxel.point_cloud_range, cfg.voxel.voxel_size)
-        self.camera_encoder = CameraEncoder(cfg.camera, tuple(cfg.data.image_size))
+        self.lidar_encoder = build_lidar_encoder(cfg.lidar, cfg.point_cloud_range, cfg.voxel_size)
+        self.camera_encoder = CameraEncoder(cfg.camera, tuple(cfg.image_size))
         self.fuser = ConvFuser(cfg.camera.out_channels, cfg.lidar.out_channels, cfg.fuser.out_channels)
         self.bev_backbone = BevBackbone(cfg.fuser.out_channels, cfg.backbone)
-        self.head = TransFusionHead(self.bev_backbone.out_channels, cfg.head, self.bev_grid, cfg.voxel.point_cloud_range)
+        self.head = TransFusionHead(self.bev_backbone.out_channels, cfg.head, self.bev_grid, cfg.point_cloud_range)
 
     def extract_lidar(self, batch: Batch) -> torch.Tensor:
         """``F_L (B, C_L, H, W)`` from the batch's voxels."""

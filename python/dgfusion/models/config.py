@@ -1,10 +1,15 @@
-"""Configs of the BEVFusion stages: encoders, fuser, BEV backbone, TransFusion head.
+"""Configs of the detector's model stages: encoders, fuser, BEV backbone, TransFusion head,
+and :class:`ModelConfig`, the parts one detector is built from.
 
 Defaults are BEVFusion's published nuScenes settings (``configs/nuscenes/det/
-transfusion/secfpn/camera+lidar/swint_v0p075``); :mod:`dgfusion.configs` holds the
-named paper / CPU-sized variants. :func:`check_detector_config` rejects
-semantically inconsistent combinations (for example a camera BEV grid that does
-not coincide with the LiDAR grid) with a message naming the keys.
+transfusion/secfpn/camera+lidar/swint_v0p075``); :mod:`dgfusion.config.presets` holds the
+named paper / CPU-sized variants. :func:`check_model_config` rejects semantically
+inconsistent combinations (for example a camera BEV grid that does not coincide with
+the LiDAR grid) with a message naming the keys.
+
+The small facts these checks need about the modules (the Swin variants we build,
+the voxel encoder's compressed height) live here, and the model code imports them
+from here: configs import no model code.
 """
 
 from __future__ import annotations
@@ -13,6 +18,36 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from dgfusion.checks import fields_at_least
+from dgfusion.conventions import BevGrid
+from dgfusion.models.instance.config import DGFusionConfig
+
+
+@dataclass(frozen=True)
+class SwinSpec:
+    """Architecture of a Swin variant (mmdetection's argument names), see :mod:`dgfusion.models.camera.swin`."""
+
+    embed_dims: int = 96
+    depths: tuple[int, ...] = (2, 2, 6, 2)
+    num_heads: tuple[int, ...] = (3, 6, 12, 24)
+    window_size: int = 7
+    mlp_ratio: int = 4
+    patch_size: int = 4
+
+
+#: Our own backbones, by ``camera.backbone`` name.
+OWN_BACKBONES: dict[str, SwinSpec] = {"swin_t": SwinSpec()}
+
+
+def _down(size: int, kernel: int, stride: int, padding: int) -> int:
+    return (size + 2 * padding - kernel) // stride + 1
+
+
+def compressed_height(depth: int, z_paddings) -> int:
+    """z size after the voxel encoder's stride-2 stage convs (kernel 3, ``z_paddings``) and its
+    (3, 1, 1)/2 output conv (:mod:`dgfusion.models.lidar.voxelnet`)."""
+    for p in z_paddings:
+        depth = _down(depth, 3, 2, p)
+    return _down(depth, 3, 2, 0)
 
 
 @dataclass
@@ -91,8 +126,6 @@ class CameraEncoderConfig:
 def check_backbone_name(name: str) -> None:
     """``camera.backbone`` must be ours (``swin_t``) or a timm model; the error suggests the closest names."""
     import timm  # the detector needs it anyway; imported here so that a typo fails at config load
-
-    from dgfusion.models.camera.swin import OWN_BACKBONES
 
     if name not in OWN_BACKBONES and not timm.is_model(name):
         import difflib
@@ -177,26 +210,47 @@ class HeadConfig:
             raise ValueError(f"config: head.nms_kernel_size must be odd and >= 1 (1: no suppression), got {self.nms_kernel_size}")
 
 
-def lidar_bev_grid(cfg):
-    """The BEV grid of ``F_L`` (and of ``F_C``, the fused map and the head) for a ``DetectorConfig``."""
-    from dgfusion.conventions import BevGrid
+@dataclass
+class ModelConfig:
+    """What one detector is built from: TransFusion-L when ``camera`` and ``fuser`` are None,
+    BEVFusion when ``dgfusion`` is None, DGFusion otherwise.
 
-    return BevGrid.from_range(cfg.voxel.point_cloud_range, cfg.voxel.voxel_size[0], cfg.lidar.output_stride)
+    ``point_cloud_range`` / ``voxel_size`` are the voxel grid the LiDAR encoder reads and
+    ``image_size`` the ``(H, W)`` camera input (the data stage's ``voxel`` and
+    ``data.image_size``). A ``DetectorConfig``'s ``model`` is this view of its parts; the
+    errors of :func:`check_model_config` name the keys as a detector config spells them.
+    """
+
+    point_cloud_range: tuple[float, float, float, float, float, float]
+    voxel_size: tuple[float, float, float]
+    image_size: tuple[int, int]
+    lidar: LidarEncoderConfig
+    camera: CameraEncoderConfig | None
+    fuser: FuserConfig | None
+    backbone: BevBackboneConfig
+    head: HeadConfig
+    dgfusion: DGFusionConfig | None = None
 
 
-def camera_bev_grid(camera: CameraEncoderConfig):
+def lidar_bev_grid(cfg: ModelConfig) -> BevGrid:
+    """The BEV grid of ``F_L`` (and of ``F_C``, the fused map and the head)."""
+    return BevGrid.from_range(cfg.point_cloud_range, cfg.voxel_size[0], cfg.lidar.output_stride)
+
+
+def camera_bev_grid(camera: CameraEncoderConfig) -> BevGrid:
     """The BEV grid of ``F_C`` implied by the LSS bounds and ``downsample``."""
-    from dgfusion.conventions import BevGrid
-
     return BevGrid(
         camera.xbound[0], camera.ybound[0], camera.xbound[1], camera.ybound[1], camera.xbound[2] * camera.downsample
     )
 
 
-def check_detector_config(cfg) -> None:
-    """Raises ``ValueError`` naming the keys of a semantically inconsistent ``DetectorConfig``."""
-    voxel, lidar, camera = cfg.voxel, cfg.lidar, cfg.camera
-    pcr, vs = voxel.point_cloud_range, voxel.voxel_size
+def check_model_config(cfg: ModelConfig) -> None:
+    """Raises ``ValueError`` naming the keys of a semantically inconsistent detector (the
+    detector config's keys), ``TypeError`` when ``cfg`` is not a :class:`ModelConfig`."""
+    if not isinstance(cfg, ModelConfig):
+        raise TypeError(f"expected a ModelConfig (a DetectorConfig's .model), got {type(cfg).__name__}")
+    lidar, camera = cfg.lidar, cfg.camera
+    pcr, vs = cfg.point_cloud_range, cfg.voxel_size
     for axis in range(3):
         extent = pcr[axis + 3] - pcr[axis]
         if extent <= 0 or vs[axis] <= 0:
@@ -228,8 +282,6 @@ def check_detector_config(cfg) -> None:
             )
         if len(lidar.encoder_z_paddings) != len(lidar.encoder_channels) - 1:
             raise ValueError("config: lidar.encoder_z_paddings needs one value per stride-2 stage (len(encoder_channels) - 1)")
-        from dgfusion.models.lidar.voxelnet import compressed_height
-
         depth = compressed_height(round((pcr[5] - pcr[2]) / vs[2]) + 1, lidar.encoder_z_paddings)
         expected = lidar.encoder_channels[-1][-1] * depth
         if lidar.out_channels != expected:
@@ -248,7 +300,7 @@ def check_detector_config(cfg) -> None:
     _check_backbone_and_head(cfg, lg)
 
 
-def _check_camera(cfg, lg) -> None:
+def _check_camera(cfg: ModelConfig, lg: BevGrid) -> None:
     """The camera branch's grid, image size and depth bins against the LiDAR side."""
     camera = cfg.camera
     if cfg.fuser is None:
@@ -260,17 +312,17 @@ def _check_camera(cfg, lg) -> None:
             f"{cg} does not coincide with the LiDAR BEV grid (voxel.point_cloud_range, voxel.voxel_size, "
             f"lidar.output_stride) {lg}"
         )
-    h_img, w_img = cfg.data.image_size
+    h_img, w_img = cfg.image_size
     fs = camera.feature_stride
     if h_img % fs or w_img % fs:
-        raise ValueError(f"config: data.image_size {tuple(cfg.data.image_size)} is not divisible by camera.feature_stride = {fs}")
+        raise ValueError(f"config: data.image_size {tuple(cfg.image_size)} is not divisible by camera.feature_stride = {fs}")
     if camera.use_depth_hints and (fs % 4 or fs < 4):
         raise ValueError(f"config: camera.use_depth_hints needs camera.feature_stride a multiple of 4, got {fs}")
     if not (camera.depth_bins[1] > camera.depth_bins[0] > 0 and camera.depth_bins[2] > 0):
         raise ValueError(f"config: camera.depth_bins must be (min > 0, max > min, step > 0), got {camera.depth_bins}")
 
 
-def _check_backbone_and_head(cfg, lg) -> None:
+def _check_backbone_and_head(cfg: ModelConfig, lg: BevGrid) -> None:
     backbone, head = cfg.backbone, cfg.head
     n = len(backbone.layer_nums)
     for key in ("layer_strides", "num_filters", "upsample_strides", "num_upsample_filters"):

@@ -19,7 +19,7 @@ from torch import nn
 
 from dgfusion.conventions import BevGrid
 from dgfusion.models.bev_backbone import BevBackbone
-from dgfusion.models.config import check_detector_config, lidar_bev_grid
+from dgfusion.models.config import ModelConfig, check_model_config, lidar_bev_grid
 from dgfusion.models.heads import TransFusionHead
 from dgfusion.models.lidar import build_lidar_encoder
 from dgfusion.structures import Batch, Detections
@@ -29,16 +29,16 @@ class TransFusionL(nn.Module):
     """``forward(batch)``: weighted losses ``dict[str, Tensor]`` in training mode, ``list[Detections]``
     in eval mode. The batch's camera tensors are not read (they may hold no cameras)."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg: ModelConfig):
         super().__init__()
         if cfg.camera is not None:
             raise ValueError("TransFusionL: cfg.camera is set (that config describes a camera + LiDAR detector)")
-        check_detector_config(cfg)
+        check_model_config(cfg)
         self.cfg = cfg = copy.deepcopy(cfg)  # as BEVFusion: later edits of cfg leave the model alone
         self.bev_grid: BevGrid = lidar_bev_grid(cfg)
-        self.lidar_encoder = build_lidar_encoder(cfg.lidar, cfg.voxel.point_cloud_range, cfg.voxel.voxel_size)
+        self.lidar_encoder = build_lidar_encoder(cfg.lidar, cfg.point_cloud_range, cfg.voxel_size)
         self.bev_backbone = BevBackbone(cfg.lidar.out_channels, cfg.backbone)
-        self.head = TransFusionHead(self.bev_backbone.out_channels, cfg.head, self.bev_grid, cfg.voxel.point_cloud_range)
+        self.head = TransFusionHead(self.bev_backbone.out_channels, cfg.head, self.bev_grid, cfg.point_cloud_range)
 
     def extract_lidar(self, batch: Batch) -> torch.Tensor:
         """``F_L (B, C_L, H, W)`` from the batch's voxels."""

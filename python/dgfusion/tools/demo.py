@@ -95,7 +95,7 @@ class _Progress:
 
 def run_demo(out: str | Path, settings: DemoSettings | None = None) -> Path:
     """Runs the whole demo into ``out``; returns the path of ``report.md``."""
-    from dgfusion.configs import get_config
+    from dgfusion.config.presets import get_config
     from dgfusion.data.infos import create_infos
     from dgfusion.data.synthetic import make_dataset
     from dgfusion.evaluation.nuscenes import find_version
@@ -154,7 +154,7 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None) -> Path:
 def _demo_config(cfg, s: DemoSettings, steps: int | None = None):
     """The named config with the demo's short schedule (a higher lr and a short warm-up for few
     steps) and, for DGFusion, the demo's gamma and eta."""
-    from dgfusion.config import merge
+    from dgfusion.config.schema import merge
 
     over = {"train": {
         "max_steps": steps or s.steps, "batch_size": s.batch_size, "lr": s.lr, "warmup_steps": s.warmup_steps,
@@ -167,7 +167,7 @@ def _demo_config(cfg, s: DemoSettings, steps: int | None = None):
 
 def _train_stage1(data_root: Path, work: Path, s: DemoSettings) -> dict:
     """Stage 1: ``transfusion_l_small`` from random weights, with GT-sampling from the training split."""
-    from dgfusion.configs import get_config
+    from dgfusion.config.presets import get_config
     from dgfusion.data.gt_sampling import create_gt_database
     from dgfusion.engine.train import train
 

@@ -353,7 +353,7 @@ def profile_single(
     from dgfusion.structures import collate
 
     check_index(index, dataset)
-    model = build_detector(cfg)
+    model = build_detector(cfg.model)
     if checkpoint:
         from dgfusion.engine.checkpoint import load_model_weights
 
@@ -522,7 +522,7 @@ def _build_pair(dg_cfg, base_cfg, checkpoint) -> dict[str, nn.Module]:
     its shared weights (encoders, fuser, backbone, head) into the other."""
     from dgfusion.models import build_detector
 
-    models = {"dgfusion": build_detector(dg_cfg), "baseline": build_detector(base_cfg)}
+    models = {"dgfusion": build_detector(dg_cfg.model), "baseline": build_detector(base_cfg.model)}
     if checkpoint:
         from dgfusion.engine.checkpoint import check_compatible, load_checkpoint
 

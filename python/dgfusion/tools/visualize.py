@@ -347,7 +347,8 @@ def visualize_sample(
     import dataclasses
 
     from dgfusion.checks import in_range
-    from dgfusion.config import DetectorConfig, load_config
+    from dgfusion.config.detector import DetectorConfig
+    from dgfusion.config.presets import load_config
     from dgfusion.engine.data import build_dataset, check_index
     from dgfusion.engine.distributed import resolve_device
 
@@ -414,7 +415,7 @@ def run_with_bev_capture(model, sample, device: str | torch.device = "cpu"):
 def _load_model(cfg, checkpoint, device: torch.device):
     from dgfusion.models import build_detector
 
-    model = build_detector(cfg)
+    model = build_detector(cfg.model)
     if checkpoint:
         from dgfusion.engine.checkpoint import load_model_weights
 

@@ -9,6 +9,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from dgfusion.models.config import OWN_BACKBONES
+
 
 class ImageBackbone(nn.Module):
     """``timm.create_model(name, features_only=True, out_indices=...)``; weights only from a local file.
@@ -69,13 +71,13 @@ class ImageBackbone(nn.Module):
 def build_image_backbone(
     name: str, out_indices: tuple[int, ...], image_size: tuple[int, int], pretrained_path: str | None, kwargs: dict[str, Any] | None
 ) -> nn.Module:
-    """Our Swin (``name`` in :data:`~dgfusion.models.camera.swin.OWN_BACKBONES`) or a timm backbone.
+    """Our Swin (``name`` in :data:`~dgfusion.models.config.OWN_BACKBONES`) or a timm backbone.
 
     Both expose ``channels``, ``reductions`` and ``forward(images) -> list of NCHW maps``.
     Our Swin takes ``drop_path_rate`` from ``kwargs`` and reports the weights it loaded
     (``load_report``, also logged).
     """
-    from dgfusion.models.camera.swin import OWN_BACKBONES, SwinTransformer, load_swin_weights
+    from dgfusion.models.camera.swin import SwinTransformer, load_swin_weights
 
     if name not in OWN_BACKBONES:
         return ImageBackbone(name, out_indices, image_size, pretrained_path, kwargs)

@@ -20,21 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-
-@dataclass(frozen=True)
-class SwinSpec:
-    """Architecture of a Swin variant (mmdetection's argument names)."""
-
-    embed_dims: int = 96
-    depths: tuple[int, ...] = (2, 2, 6, 2)
-    num_heads: tuple[int, ...] = (3, 6, 12, 24)
-    window_size: int = 7
-    mlp_ratio: int = 4
-    patch_size: int = 4
-
-
-#: Our own backbones, by ``camera.backbone`` name.
-OWN_BACKBONES: dict[str, SwinSpec] = {"swin_t": SwinSpec()}
+# With the camera config, whose backbone-name check needs them; OWN_BACKBONES is re-exported (its old home).
+from dgfusion.models.config import OWN_BACKBONES, SwinSpec
 
 
 def relative_position_index(window: int) -> torch.Tensor:

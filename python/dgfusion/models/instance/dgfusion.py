@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from dgfusion.config import DetectorConfig
 from dgfusion.models.bevfusion import BEVFusion
+from dgfusion.models.config import ModelConfig
 from dgfusion.models.instance.dipm import DifficultyAwarePairMatcher, SampleMatches
 from dgfusion.models.instance.igpe import IGPE
 from dgfusion.models.instance.ifg import NUM_KEY_SAMPLES, InstanceFeatureGenerator
@@ -33,7 +33,7 @@ class DGFusion(BEVFusion):
     (EIP / C-HIP / L-HIP indices with the instances' centres, labels and scores).
     """
 
-    def __init__(self, cfg: DetectorConfig) -> None:
+    def __init__(self, cfg: ModelConfig) -> None:
         if cfg.dgfusion is None:
             raise ValueError("DGFusion: cfg.dgfusion is None (that config describes a BEVFusion detector)")
         super().__init__(cfg)

@@ -13,7 +13,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from dgfusion.models.config import LidarEncoderConfig
+# compressed_height lives with the config, whose check needs it; re-exported here (its old home).
+from dgfusion.models.config import LidarEncoderConfig, compressed_height
 
 
 def _spconv():
@@ -57,17 +58,6 @@ def input_block(spconv, cfg: LidarEncoderConfig) -> "SparseConvBlock":
     """The first submanifold conv (``in_channels -> base_channels``) with its norm and ReLU."""
     conv = spconv.SubMConv3d(cfg.in_channels, cfg.base_channels, 3, padding=1, bias=False, indice_key="subm1")
     return SparseConvBlock(conv, cfg.base_channels, cfg.norm_momentum)
-
-
-def _down(size: int, kernel: int, stride: int, padding: int) -> int:
-    return (size + 2 * padding - kernel) // stride + 1
-
-
-def compressed_height(depth: int, z_paddings) -> int:
-    """z size after the stride-2 stage convs (kernel 3, ``z_paddings``) and the (3, 1, 1)/2 output conv."""
-    for p in z_paddings:
-        depth = _down(depth, 3, 2, p)
-    return _down(depth, 3, 2, 0)
 
 
 def mean_voxel_features(voxels: torch.Tensor, num_points: torch.Tensor) -> torch.Tensor:

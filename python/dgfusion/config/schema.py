@@ -1,9 +1,13 @@
-"""Typed configs: one dataclass tree per detector, loadable from YAML.
+"""Config dataclasses <-> plain dicts and YAML, strictly typed.
 
-``DetectorConfig`` gathers the stage configs; each stage's dataclass lives with
-its stage (``data.config``, ``models.config``, ``models.instance.config``,
-``engine.config``). :func:`from_dict` is strict: an unknown key or a value of the
-wrong type is a ``ValueError`` naming the dotted key.
+:func:`from_dict` is strict: an unknown key or a value of the wrong type is a
+``ValueError`` naming the dotted key. :func:`load_yaml` reads a file that may start
+from a named config (``base: NAME``) and override any nested key.
+
+The low layer of :mod:`dgfusion.config`: nothing here knows a detector, and it
+imports nothing from dgfusion. The stage configs still do not import it: importing
+any module of this package runs its ``__init__``, which loads the detector config and
+with it the stage configs (they check their values with :mod:`dgfusion.checks`).
 """
 
 from __future__ import annotations
@@ -11,42 +15,12 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Callable, TypeVar
 
 import yaml
 
-from dgfusion.data.config import DataConfig, VoxelConfig
-from dgfusion.engine.config import TrainConfig
-from dgfusion.models.config import (
-    BevBackboneConfig,
-    CameraEncoderConfig,
-    FuserConfig,
-    HeadConfig,
-    LidarEncoderConfig,
-)
-from dgfusion.models.instance.config import DGFusionConfig
-
 T = TypeVar("T")
-
-
-@dataclass
-class DetectorConfig:
-    """A whole detector: BEVFusion when ``dgfusion`` is None, DGFusion otherwise, and the
-    LiDAR-only TransFusion-L when ``camera`` and ``fuser`` are None (its BEV backbone then
-    reads ``F_L`` directly)."""
-
-    name: str = "bevfusion_small"
-    voxel: VoxelConfig = field(default_factory=VoxelConfig)
-    data: DataConfig = field(default_factory=DataConfig)
-    lidar: LidarEncoderConfig = field(default_factory=LidarEncoderConfig)
-    camera: CameraEncoderConfig | None = field(default_factory=CameraEncoderConfig)
-    fuser: FuserConfig | None = field(default_factory=FuserConfig)
-    backbone: BevBackboneConfig = field(default_factory=BevBackboneConfig)
-    head: HeadConfig = field(default_factory=HeadConfig)
-    dgfusion: DGFusionConfig | None = None
-    train: TrainConfig = field(default_factory=TrainConfig)
 
 
 def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
@@ -73,32 +47,20 @@ def to_dict(config: Any) -> dict[str, Any]:
     return _plain(dataclasses.asdict(config))
 
 
-def load_config(name_or_path: str | Path) -> DetectorConfig:
-    """A named config (``bevfusion_small``, ``dgfusion_paper``, ...) or a YAML file.
-
-    A YAML file may start from a named config with ``base: NAME`` and override
-    any nested key.
-    """
-    from dgfusion.configs import NAMED_CONFIGS, get_config
-
-    text = str(name_or_path)
-    if text in NAMED_CONFIGS:
-        return get_config(text)
-    path = Path(text)
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"config: {text!r} is neither a named config ({', '.join(NAMED_CONFIGS)}) nor a YAML file"
-        )
+def load_yaml(cls: type[T], path: Path, named: Callable[[str], T]) -> T:
+    """The YAML file ``path`` as a ``cls``; ``base: NAME`` starts from ``named(NAME)`` and
+    overrides its keys with the file's."""
     data = yaml.safe_load(path.read_text()) or {}
     if not isinstance(data, dict):
         raise ValueError(f"config {path}: expected a mapping at the top level")
     base = data.pop("base", None)
     if base is None:
-        return from_dict(DetectorConfig, data)
-    return merge(get_config(base), data)
+        return from_dict(cls, data)
+    return merge(named(base), data)
 
 
-def save_config(config: DetectorConfig, path: str | Path) -> None:
+def save_config(config: Any, path: str | Path) -> None:
+    """Writes a config dataclass as YAML (what :func:`load_yaml` reads back)."""
     Path(path).write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
 
 
