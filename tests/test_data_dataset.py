@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import pickle
 
 import numpy as np
 import pytest
@@ -10,8 +11,9 @@ import torch
 from scipy.spatial import cKDTree
 
 from dgfusion.conventions import CAMERA_NAMES
-from dgfusion.data import DataConfig, NuScenesDataset, VoxelConfig, create_infos, load_points
+from dgfusion.data import DataConfig, NuScenesDataset, VoxelConfig, create_infos, load_points, validate_records
 from dgfusion.data.augment import box_corners, project_points
+from dgfusion.data.records import INFO_FORMAT, INFO_SCHEMA
 from dgfusion.data.sampling import cbgs_indices
 from dgfusion.structures import Batch, collate
 
@@ -207,17 +209,29 @@ def test_broken_images_and_cameras(broken_root):
         _dataset(root, infos)[0]
 
 
+def _info_file(root, infos):
+    """``infos`` as an info file of ours, written as is (no check on the way out)."""
+    path = root / "broken" / "infos.pkl"
+    path.write_bytes(pickle.dumps({"metadata": {"format": INFO_FORMAT, "schema": INFO_SCHEMA}, "infos": infos}))
+    return path
+
+
 def test_bad_records_are_refused_up_front(broken_root):
+    # Records are checked where they enter: reading a file, or validate_records for records built by hand.
     root, infos = broken_root
     infos[0]["gt_boxes"] = infos[0]["gt_boxes"].copy()
     infos[0]["gt_boxes"][2, 4] = -1.0
     with pytest.raises(ValueError, match=f"sample {infos[0]['token']}.*box 2"):
-        _dataset(root, infos)
+        _dataset(root, _info_file(root, infos))
+    with pytest.raises(ValueError, match=f"sample {infos[0]['token']}.*box 2"):
+        validate_records(infos)
     infos[0]["gt_boxes"][2, 4] = 1.0
     labels = infos[0]["gt_labels"]
     infos[0]["gt_labels"] = labels[:-1]
     with pytest.raises(ValueError, match="gt_labels has"):
-        _dataset(root, infos)
+        _dataset(root, _info_file(root, infos))
+    with pytest.raises(ValueError, match="gt_labels has"):
+        validate_records(infos)
     infos[0]["gt_labels"] = labels
     with pytest.raises(ValueError, match="no records"):
         _dataset(root, [])

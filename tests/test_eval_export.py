@@ -114,7 +114,7 @@ def test_nan_velocity_exports_as_zero():
 def test_split_names_accept_ours_and_the_devkits(tmp_path):
     import json
 
-    from dgfusion.engine.evaluate import split_names
+    from dgfusion.data.nuscenes_splits import split_names
 
     assert split_names(tmp_path, "val", "v1.0-mini") == ("val", "mini_val")
     assert split_names(tmp_path, "val", "v1.0-trainval") == ("val", "val")

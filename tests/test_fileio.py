@@ -108,8 +108,8 @@ def test_planted_caches_and_infos_option_never_run_the_payload(tmp_path, capsys)
 
 def test_foreign_files_are_unpickled_once(tmp_path, monkeypatch):
     calls = []
-    unpickle = readers.load_data_pickle
-    monkeypatch.setattr(readers, "load_data_pickle", lambda f: calls.append(1) or unpickle(f))
+    unpickle = readers.common.load_data_pickle
+    monkeypatch.setattr(readers.common, "load_data_pickle", lambda f: calls.append(1) or unpickle(f))
     legacy = {"infos": [{"token": "x", "timestamp": 1e6, "lidar_path": "samples/LIDAR_TOP/a.bin",
                          "lidar2ego_translation": [0, 0, 0], "lidar2ego_rotation": [1, 0, 0, 0],
                          "ego2global_translation": [0, 0, 0], "ego2global_rotation": [1, 0, 0, 0]}]}  # fmt: skip
@@ -267,7 +267,7 @@ def test_a_cache_creation_killed_part_way_is_redone_and_its_orphan_removed(tmp_p
     import multiprocessing
     import signal
 
-    import dgfusion.evaluation.nuscenes as nuscenes
+    import dgfusion.data.nuscenes_splits as nuscenes_splits
 
     (tmp_path / "root").mkdir()
     child = multiprocessing.get_context("fork").Process(target=_save_then_die_part_way, args=(tmp_path / "infos_train.pkl", seed))
@@ -276,7 +276,7 @@ def test_a_cache_creation_killed_part_way_is_redone_and_its_orphan_removed(tmp_p
     assert child.exitcode == -signal.SIGKILL
     # No truncated cache blocks the next run: only the orphaned temporary file is there.
     assert sorted(p.name for p in tmp_path.iterdir()) == [f".infos_train.pkl.tmp{child.pid}", "root"]
-    monkeypatch.setattr(nuscenes, "find_version", lambda root: "v1.0-mini")
+    monkeypatch.setattr(nuscenes_splits, "find_version", lambda root: "v1.0-mini")
     monkeypatch.setattr(infos_mod, "create_infos", lambda root, version, split, out_path: save_infos([record()], out_path) and [record()])
     assert engine_data.resolve_infos(tmp_path / "root", None, "train", tmp_path)[0]["token"] == "t0"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["infos_train.pkl", "root"]

@@ -20,10 +20,10 @@ from PIL import Image  # noqa: E402
 from pyquaternion import Quaternion  # noqa: E402
 
 from dgfusion import cli  # noqa: E402
-from dgfusion.data import synthetic  # noqa: E402
-from dgfusion.data import synthetic_scene as sc  # noqa: E402
-from dgfusion.data import synthetic_sensors as ss  # noqa: E402
-from dgfusion.data import synthetic_tables as tb  # noqa: E402
+from dgfusion.data import nuscenes_splits, synthetic  # noqa: E402
+from dgfusion.data.synthetic import scene as sc  # noqa: E402
+from dgfusion.data.synthetic import sensors as ss  # noqa: E402
+from dgfusion.data.synthetic import tables as tb  # noqa: E402
 
 ARGS = dict(scenes=2, samples_per_scene=3, seed=3, image_size=(96, 176))
 
@@ -51,7 +51,7 @@ def test_devkit_loads_with_linked_tables(nusc, dataroot):
     assert len(nusc.scene) == 2 and len(nusc.sample) == 6
     splits = json.loads((dataroot / "splits.json").read_text())
     assert splits["train"] == ["scene-0061"] and splits["val"] == ["scene-0103"]
-    assert tb.MINI_TRAIN == tuple(nus_splits.mini_train) and tb.MINI_VAL == tuple(nus_splits.mini_val)
+    assert nuscenes_splits.MINI_TRAIN == tuple(nus_splits.mini_train) and nuscenes_splits.MINI_VAL == tuple(nus_splits.mini_val)
     for scene in nusc.scene:
         tokens, token = [], scene["first_sample_token"]
         while token:

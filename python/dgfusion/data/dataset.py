@@ -48,7 +48,8 @@ from PIL import Image, UnidentifiedImageError
 from dgfusion.conventions import CAMERA_NAMES, CLASS_NAMES
 from dgfusion.data import augment
 from dgfusion.data.config import DataConfig, VoxelConfig
-from dgfusion.data.infos import load_infos, pad_intrinsics, validate_record
+from dgfusion.data.geometry import pad_intrinsics
+from dgfusion.data.readers import load_infos
 from dgfusion.data.sampling import cbgs_indices, subset_indices
 from dgfusion.structures import Sample
 
@@ -140,6 +141,10 @@ def in_range_3d(xyz: np.ndarray, point_cloud_range) -> np.ndarray:
 class NuScenesDataset(torch.utils.data.Dataset):
     """Info records (or an info file path) -> :class:`Sample` (see the module docstring).
 
+    Records are used as the readers return them, validated
+    (:mod:`dgfusion.data.records`); records built by hand go through
+    :func:`~dgfusion.data.records.validate_records` first.
+
     ``training``: augmentations, random sweep choice, ``data.subset`` and ``data.cbgs``
     (``self.indices`` is then the CBGS list into ``self.infos``); otherwise every record
     once, in order. GT-sampling (training only) runs in the epochs below
@@ -159,8 +164,6 @@ class NuScenesDataset(torch.utils.data.Dataset):
         records = load_infos(infos) if isinstance(infos, (str, Path)) else list(infos)
         if not records:
             raise ValueError("infos: no records")
-        for i, record in enumerate(records):
-            validate_record(record, f"infos[{i}]")
         if data.num_sweeps < 1:
             raise ValueError(f"data.num_sweeps: expected >= 1 (the keyframe counts), got {data.num_sweeps}")
         if training:

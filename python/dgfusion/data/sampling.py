@@ -4,7 +4,7 @@ Subsets (of the *training* records, chosen deterministically, no seed):
 
 - ``"full"``: every record.
 - ``"mini"``: the records whose scene is in the official nuScenes ``mini_train`` scene
-  list (``nuscenes.utils.splits.mini_train``, 8 scenes, ~1.3 % of the training set;
+  list (:data:`dgfusion.data.nuscenes_splits.MINI_TRAIN`, 8 scenes, ~1.3 % of the training set;
   the paper's "mini"). A ``ValueError`` when none of those scenes is present.
 - ``"10%"`` / ``"25%"``: the records sorted by ``(scene_name, timestamp, token)``, then
   every k-th one starting with the first (k = 10 / 4), so each scene keeps keyframes
@@ -28,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from dgfusion.conventions import NUM_CLASSES
+from dgfusion.data.nuscenes_splits import MINI_TRAIN
 
 SUBSET_STRIDE = {"10%": 10, "25%": 4}
 
@@ -38,9 +39,7 @@ def subset_indices(infos: list[dict], subset: str) -> np.ndarray:
     if subset == "full":
         return np.arange(n)
     if subset == "mini":
-        from nuscenes.utils.splits import mini_train
-
-        keep = np.array([info["scene_name"] in set(mini_train) for info in infos], dtype=bool)
+        keep = np.array([info["scene_name"] in set(MINI_TRAIN) for info in infos], dtype=bool)
         if not keep.any():
             raise ValueError("subset 'mini': none of the records is from a nuScenes mini_train scene")
         return np.flatnonzero(keep)

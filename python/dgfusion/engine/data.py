@@ -41,7 +41,7 @@ def resolve_infos(
 ) -> list[dict[str, Any]]:
     """Info records of ``split`` (see the module docstring for where they come from)."""
     from dgfusion.data.infos import create_infos, load_infos
-    from dgfusion.evaluation.nuscenes import find_version
+    from dgfusion.data.nuscenes_splits import find_version
 
     if infos is not None:
         return load_infos(require_file(infos, "--infos: info file"))

@@ -22,6 +22,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from dgfusion.config import DetectorConfig
+from dgfusion.data.nuscenes_splits import devkit_split, find_version, split_names  # devkit_split: also importable from here
 from dgfusion.models.instance.activity import InstanceActivity, has_instance_modules
 from dgfusion.structures import Detections, collate
 
@@ -76,30 +77,6 @@ def run_inference(
     return detections, metas
 
 
-def devkit_split(eval_set: str, version: str) -> str:
-    """Our split names -> the devkit's: ``val``/``train`` of a ``*-mini`` version are ``mini_val``/``mini_train``."""
-    if version.endswith("mini") and eval_set in ("train", "val"):
-        return f"mini_{eval_set}"
-    return eval_set
-
-
-def split_names(data_root: str | Path, eval_set: str, version: str) -> tuple[str, str]:
-    """``eval_set`` -> (our info split, the devkit's split name).
-
-    The synthetic generator's ``splits.json`` names both (``"val"`` and
-    ``"val_split": "mini_val"``), so either spelling works; otherwise ``val``/``train``
-    of a ``*-mini`` version are the devkit's ``mini_val``/``mini_train``.
-    """
-    split_file = Path(data_root) / "splits.json"
-    if split_file.is_file():
-        table = json.loads(split_file.read_text())
-        for ours in ("train", "val"):
-            devkit = table.get(f"{ours}_split")
-            if eval_set in (ours, devkit):
-                return ours, devkit or devkit_split(ours, version)
-    return eval_set, devkit_split(eval_set, version)
-
-
 def load_detector(cfg: DetectorConfig, checkpoint: str | Path) -> nn.Module:
     """The detector of ``cfg`` with the weights of ``checkpoint`` (checked against the model)."""
     from dgfusion.engine.checkpoint import load_model_weights
@@ -133,9 +110,10 @@ def evaluate(
     ``infos`` selects fewer). ``out_dir`` defaults to ``<checkpoint dir>/eval_<checkpoint name>``.
     """
     from dgfusion.checks import at_least
+    from dgfusion.data.readers.nuscenes import open_nuscenes
     from dgfusion.engine.data import build_dataset
     from dgfusion.engine.distributed import resolve_device
-    from dgfusion.evaluation.nuscenes import export_results, find_version, format_metrics, load_nusc, run_detection_eval, write_results
+    from dgfusion.evaluation.nuscenes import export_results, format_metrics, run_detection_eval, write_results
 
     at_least("--batch-size", batch_size, 1)
     at_least("--workers", workers, 0)
@@ -152,10 +130,8 @@ def evaluate(
         amp_dtype=inference_amp_dtype(cfg), activity=activity,
     )
     results_path = write_results(export_results(detections, metas), out / "results_nusc.json")
-    summary = run_detection_eval(
-        load_nusc(data_root, version), results_path, devkit_set, out,
-        sample_tokens=[m["token"] for m in metas],
-    )
+    nusc = open_nuscenes(data_root, version)  # once, for the metric and the breakdown
+    summary = run_detection_eval(nusc, results_path, devkit_set, out, sample_tokens=[m["token"] for m in metas])
     report = {"checkpoint": str(checkpoint), "config_name": cfg.name, "eval_set": eval_set, "num_samples": len(metas), **summary}
     if activity is not None:
         report["instance_activity"] = activity.summary()
@@ -167,7 +143,7 @@ def evaluate(
         from dgfusion.evaluation.breakdown import evaluate_breakdown, to_markdown
 
         tokens = [m["token"] for m in metas]
-        print(to_markdown(evaluate_breakdown(load_nusc(data_root, version), results_path, devkit_set, out, sample_tokens=tokens)))
+        print(to_markdown(evaluate_breakdown(nusc, results_path, devkit_set, out, sample_tokens=tokens)))
     print(f"results: {results_path}\nmetrics: {out / 'metrics.json'}")
     return summary
 

@@ -20,10 +20,12 @@ sample_tokens=None) -> DetectionEval``
     callers that need the boxes or per-class metric data; ``sample_tokens`` pads the
     results to the split and restricts the evaluation with
     ``restrict_to_samples(evaluator, tokens)``.
-``load_nusc(data_root, version=None)``, ``find_version(data_root)``,
-``split_sample_tokens(nusc, eval_set)``, ``detection_config(name_or_json)``
-    Helpers. ``eval_set`` is always a devkit split name (``mini_val``, ``val``, or a
-    custom split of ``<version>/splits.json``).
+``detection_config(name_or_json)``
+    The devkit's metric settings. ``eval_set`` is always a devkit split name (``mini_val``,
+    ``val``, or a custom split of ``<version>/splits.json``): the data stage names
+    versions and splits (:mod:`dgfusion.data.nuscenes_splits`: ``find_version``,
+    ``split_sample_tokens``, ...) and opens the devkit
+    (:func:`dgfusion.data.readers.nuscenes.open_nuscenes`, also here as ``load_nusc``).
 
 Breakdowns by hardness/distance, recall and run comparison live in ``breakdown``,
 ``recall`` and ``compare``.

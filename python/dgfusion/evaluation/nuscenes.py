@@ -31,7 +31,13 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from dgfusion.conventions import CLASS_NAMES, DX, DY, DZ, VX, VY, YAW
+from dgfusion.data.nuscenes_splits import find_version, split_sample_tokens
+from dgfusion.data.readers.nuscenes import open_nuscenes
 from dgfusion.structures import Detections
+
+# The data stage opens the devkit and names versions and splits; ``load_nusc``,
+# ``find_version`` and ``split_sample_tokens`` stay importable from here.
+load_nusc = open_nuscenes
 
 # mmdetection3d's NuScenesDataset.DefaultAttribute (BEVFusion uses the same table).
 DEFAULT_ATTRIBUTES: dict[str, str] = {
@@ -192,44 +198,6 @@ def write_results(results: Mapping[str, Any], path: str | Path) -> Path:
     return path
 
 
-def find_version(data_root: str | Path) -> str:
-    """The devkit version folder (``v1.0-mini``, ...) under ``data_root``: the one holding ``sample.json``."""
-    root = Path(data_root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"data root {root} does not exist")
-    versions = sorted(p.name for p in root.iterdir() if (p / "sample.json").is_file())
-    if not versions:
-        raise FileNotFoundError(f"data root {root}: no nuScenes tables (no <version>/sample.json)")
-    if len(versions) > 1:
-        raise ValueError(f"data root {root} holds several versions {versions}; name one")
-    return versions[0]
-
-
-def load_nusc(data_root: str | Path, version: str | None = None):
-    """``nuscenes.NuScenes`` of ``data_root`` (the version found there when not given), quietly."""
-    from nuscenes.nuscenes import NuScenes
-
-    version = version or find_version(data_root)
-    with contextlib.redirect_stdout(io.StringIO()):
-        return NuScenes(version=version, dataroot=str(data_root), verbose=False)
-
-
-def split_sample_tokens(nusc, eval_set: str) -> list[str]:
-    """The sample tokens of split ``eval_set`` as the devkit defines it.
-
-    Predefined splits come from ``nuscenes.utils.splits``; any other name from the
-    dataset's ``<version>/splits.json`` (the devkit's custom splits).
-    """
-    from nuscenes.eval.common.loaders import get_samples_of_scenes
-    from nuscenes.utils.splits import create_splits_scenes, get_scenes_of_custom_split, is_predefined_split
-
-    if is_predefined_split(eval_set):
-        scenes = create_splits_scenes()[eval_set]
-    else:
-        scenes = get_scenes_of_custom_split(eval_set, nusc)
-    return get_samples_of_scenes(scenes, nusc)
-
-
 def detection_config(name_or_path: str | Path = "detection_cvpr_2019"):
     """A devkit ``DetectionConfig``: a devkit preset name or a JSON file."""
     from nuscenes.eval.common.config import config_factory
@@ -323,7 +291,7 @@ def run_detection_eval(
     curves in ``metrics_details.json``.
     """
     if isinstance(nusc, (str, Path)):
-        nusc = load_nusc(nusc)
+        nusc = open_nuscenes(nusc)
     evaluator = make_detection_eval(
         nusc, results_path, eval_set, output_dir, config=config, sample_tokens=sample_tokens, verbose=verbose
     )

@@ -97,8 +97,8 @@ def run_demo(out: str | Path, settings: DemoSettings | None = None) -> Path:
     """Runs the whole demo into ``out``; returns the path of ``report.md``."""
     from dgfusion.configs import get_config
     from dgfusion.data.infos import create_infos
+    from dgfusion.data.nuscenes_splits import find_version
     from dgfusion.data.synthetic import make_dataset
-    from dgfusion.evaluation.nuscenes import find_version
 
     s = settings or DemoSettings()
     out = Path(out)

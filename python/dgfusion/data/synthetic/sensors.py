@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dgfusion.data import synthetic_scene as sc
+from dgfusion.data.synthetic import scene as sc
 
 HDL32_ELEVATIONS_DEG = np.linspace(-30.67, 10.67, 32)  # Velodyne HDL-32E, ring 0 lowest
 SURFACE_INSET = 0.05  # [m] per side, at most 20% of a half size
@@ -441,7 +441,7 @@ _DARK = np.array([30.0, 30.0, 32.0])
 
 
 def _texture(pattern: int, base: np.ndarray, local: np.ndarray, metric: np.ndarray, side: np.ndarray) -> np.ndarray:
-    """Paint one texture (see :data:`synthetic_scene.CLASS_SPECS` pattern ids; 20 building, 21 pole, 22 hedge)."""
+    """Paint one texture (see :data:`dgfusion.data.synthetic.scene.CLASS_SPECS` pattern ids; 20 building, 21 pole, 22 hedge)."""
     x, y, z = local[:, 0], local[:, 1], local[:, 2]
     out = base.copy()
     if pattern in (1, 2, 3, 4, 5):  # vehicles: windows, then dark wheels and underbody

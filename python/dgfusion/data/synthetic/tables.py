@@ -16,8 +16,9 @@ from PIL import Image
 from pyquaternion import Quaternion
 
 from dgfusion.conventions import CAMERA_NAMES
-from dgfusion.data import synthetic_scene as sc
-from dgfusion.data import synthetic_sensors as ss
+from dgfusion.data.nuscenes_splits import MINI_TRAIN, MINI_VAL, MINI_VERSION, TRAINVAL_VERSION, devkit_split
+from dgfusion.data.synthetic import scene as sc
+from dgfusion.data.synthetic import sensors as ss
 
 LIDAR_TRANSLATION = (0.943, 0.0, 1.84)
 LIDAR_YAW = -np.pi / 2
@@ -53,12 +54,6 @@ TABLES = (
     "sample_annotation", "sample_data", "scene", "sensor", "visibility",
 )
 BASE_TIMESTAMP_US = 1_600_000_000_000_000
-# The devkit's official v1.0-mini scene names (nuscenes.utils.splits), copied so that
-# small sets need not import the devkit; tests check they match.
-MINI_TRAIN = ("scene-0061", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-1077", "scene-1094",
-              "scene-1100")
-MINI_VAL = ("scene-0103", "scene-0916")
-
 
 
 def scene_names(n: int) -> tuple[str, list[str], dict]:
@@ -70,7 +65,7 @@ def scene_names(n: int) -> tuple[str, list[str], dict]:
     if n <= 10:
         n_val = 0 if n == 1 else (1 if n <= 5 else 2)
         train, val = MINI_TRAIN[: n - n_val], MINI_VAL[:n_val]
-        version, split_names = "v1.0-mini", ("mini_train", "mini_val")
+        version = MINI_VERSION
     else:
         from nuscenes.utils import splits as nus_splits
 
@@ -78,9 +73,9 @@ def scene_names(n: int) -> tuple[str, list[str], dict]:
         if n - n_val > len(nus_splits.train) or n_val > len(nus_splits.val):
             raise ValueError(f"scenes: at most {len(nus_splits.train) + len(nus_splits.val)} supported, got {n}")
         train, val = nus_splits.train[: n - n_val], nus_splits.val[:n_val]
-        version, split_names = "v1.0-trainval", ("train", "val")
+        version = TRAINVAL_VERSION
     record = {"version": version, "train": list(train), "val": list(val),
-              "train_split": split_names[0], "val_split": split_names[1]}
+              "train_split": devkit_split("train", version), "val_split": devkit_split("val", version)}
     return version, list(train) + list(val), record
 
 

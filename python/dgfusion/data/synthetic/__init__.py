@@ -20,7 +20,7 @@ that ``nuscenes.nuscenes.NuScenes(version, dataroot)`` loads and the devkit's
   ``sweep_azimuth_steps`` (a coarser azimuth resolution than keyframes, to stay fast).
 - ``OUT/samples/CAM_*/*.jpg``: the six cameras at keyframes only, ``image_size``
   (H, W), nuScenes-like intrinsics (scaled from 1600x900) and extrinsics. Camera
-  timestamps lag/lead the LiDAR keyframe by a few ms (``synthetic_tables.CAMERA_TIME_OFFSETS_US``)
+  timestamps lag/lead the LiDAR keyframe by a few ms (``tables.CAMERA_TIME_OFFSETS_US``)
   and every sample_data has its own ego pose, as in nuScenes.
 - ``OUT/maps/<token>.png``: one semantic-prior raster (road and sidewalks, 0.1 m
   per pixel, global frame) shared by all logs.
@@ -57,6 +57,11 @@ occlusion comes on top of the designed hardness: in a 10 x 10 set (seed 0,
 defaults) about 30 annotations per keyframe, 19% of the easy ones within 40 m
 have no points and 24% visibility level 1.
 The same arguments give the same bytes.
+
+The package: :mod:`~dgfusion.data.synthetic.scene` (street scenes: ego path, objects,
+clutter), :mod:`~dgfusion.data.synthetic.sensors` (LiDAR and camera ray casting),
+:mod:`~dgfusion.data.synthetic.tables` (the devkit table rows); this module writes a
+dataset from them.
 """
 
 from __future__ import annotations
@@ -71,10 +76,11 @@ import numpy as np
 from PIL import Image
 
 from dgfusion.conventions import CAMERA_NAMES
-from dgfusion.data import synthetic_scene as sc
-from dgfusion.data import synthetic_sensors as ss
-from dgfusion.data import synthetic_tables as tb
-from dgfusion.data.synthetic_tables import (
+from dgfusion.data.nuscenes_splits import MINI_VERSION, SPLIT_FILE, TRAINVAL_VERSION
+from dgfusion.data.synthetic import scene as sc
+from dgfusion.data.synthetic import sensors as ss
+from dgfusion.data.synthetic import tables as tb
+from dgfusion.data.synthetic.tables import (
     BASE_TIMESTAMP_US,
     CAMERA_RIGS,
     CAMERA_TIME_OFFSETS_US,
@@ -154,7 +160,7 @@ def make_dataset(
     for name, rows in tables.items():
         (table_dir / f"{name}.json").write_text(json.dumps(rows, indent=1))
     splits["generator"] = {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.__dict__.items()}
-    (root / "splits.json").write_text(json.dumps(splits, indent=1))
+    (root / SPLIT_FILE).write_text(json.dumps(splits, indent=1))
     return root
 
 
@@ -327,7 +333,7 @@ def _validate(scenes, samples_per_scene, seed, image_size, objects_per_scene, li
                            int(azimuth_steps), int(sweep_azimuth_steps))
 
 
-OUTPUTS = ("samples", "sweeps", "maps", "splits.json", "v1.0-mini", "v1.0-trainval")
+OUTPUTS = ("samples", "sweeps", "maps", SPLIT_FILE, MINI_VERSION, TRAINVAL_VERSION)
 
 
 def _prepare(root: Path, overwrite: bool) -> Path:

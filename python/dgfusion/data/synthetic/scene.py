@@ -43,7 +43,7 @@ class ClassSpec:
     lwh: tuple[float, float, float]  # mean size, nuScenes-like
     reflectivity: float  # LiDAR surface reflectivity in [0, 1]
     colour: tuple[int, int, int]  # base RGB of its camera appearance
-    pattern: int  # texture id, see synthetic_sensors.shade_boxes
+    pattern: int  # texture id, see sensors.shade_boxes
     eval_range: float  # the devkit's detection_cvpr_2019 class range [m]
     weight: float  # relative frequency in a scene
 
