@@ -12,7 +12,7 @@ from pyquaternion import Quaternion
 
 from dgfusion import cli
 from dgfusion.data import create_infos, load_infos
-from dgfusion.data.infos import RECORD_KEYS
+from dgfusion.data.records import RECORD_KEYS
 
 VERSION = "v1.0-mini"
 
@@ -276,7 +276,7 @@ def _nan_first_sweep(r, field):
 def test_record_checks_name_the_field(nusc_and_infos, edit, match):
     import copy
 
-    from dgfusion.data.infos import validate_record
+    from dgfusion.data.records import validate_record
 
     record = copy.deepcopy(next(r for r in nusc_and_infos[1] if r["sweeps"] and len(r["gt_boxes"])))
     validate_record(record)  # the unedited record passes

@@ -11,7 +11,7 @@ import pytest
 
 from dgfusion.conventions import CLASS_NAMES
 from dgfusion.data import load_infos, read_legacy_infos, read_mmdet3d_infos
-from dgfusion.data.infos import RECORD_KEYS
+from dgfusion.data.records import RECORD_KEYS
 from dgfusion.data.readers import MMDET3D_NUSCENES_PREFIX, legacy_to_boxes
 
 

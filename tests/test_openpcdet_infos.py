@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from dgfusion.data import create_infos, read_openpcdet_infos
-from dgfusion.data.infos import RECORD_KEYS, load_infos
+from dgfusion.data.infos import load_infos
+from dgfusion.data.records import RECORD_KEYS
 
 VERSION = "v1.0-mini"
 MAX_SWEEPS = 11  # OpenPCDet's max_sweeps: 10 entries, a scene's first keyframe (9 earlier scans) padded

@@ -78,8 +78,6 @@ RECORD_KEYS = (
     "num_radar_pts", "valid_flag", "visibility", "attributes", "instance_tokens", "ann_tokens",
     "hardness",
 )  # fmt: skip
-
-
 PER_BOX_KEYS = ("gt_labels", "gt_names", "num_lidar_pts", "num_radar_pts", "valid_flag", "visibility", "attributes",
                 "instance_tokens", "ann_tokens", "hardness", "velocity_valid")  # fmt: skip
 
