@@ -62,7 +62,8 @@ def test_time_budget_must_be_positive(budget, tmp_path, capsys):
 def test_sizes_given_with_quick_are_kept():
     import argparse
 
-    from dgfusion.tools.demo import DemoSettings, configure_parser, settings_from
+    from dgfusion.commands.demo import configure_parser, settings_from
+    from dgfusion.tools.demo import DemoSettings
 
     parser = argparse.ArgumentParser()
     configure_parser(parser)

@@ -1,6 +1,6 @@
 """The ``dgfusion`` command line.
 
-Each sub-command lives in the module of its pipeline stage, which exposes
+Each sub-command is a module of :mod:`dgfusion.commands`, which exposes
 ``configure_parser(parser)`` and ``run(args) -> int``; modules are imported only
 when their command runs, so ``dgfusion --help`` stays fast.
 
@@ -17,17 +17,17 @@ from collections.abc import Callable
 
 # (command, module, one-line help)
 COMMANDS: tuple[tuple[str, str, str], ...] = (
-    ("make-dataset", "dgfusion.data.synthetic", "write a synthetic nuScenes-format dataset"),
-    ("create-infos", "dgfusion.data.infos", "read a nuScenes root once and write the info file"),
-    ("create-gt-database", "dgfusion.data.gt_sampling", "write the GT-sampling database of an info file's objects"),
-    ("train", "dgfusion.engine.train", "train a detector from a named config or YAML file"),
-    ("evaluate", "dgfusion.engine.evaluate", "evaluate a checkpoint with the nuScenes devkit"),
-    ("predict", "dgfusion.engine.predict", "run a checkpoint on samples, boxes in the LiDAR frame"),
-    ("convert-checkpoint", "dgfusion.engine.convert", "convert an OpenPCDet TransFusion-L / BEVFusion checkpoint to ours"),
-    ("compare", "dgfusion.evaluation.compare", "print two evaluation runs side by side"),
-    ("profile", "dgfusion.tools.profile", "per-component latency of DGFusion and its baseline"),
-    ("visualize", "dgfusion.tools.visualize", "draw BEV, camera and instance-pair pictures"),
-    ("demo", "dgfusion.tools.demo", "the end-to-end demo: data, training, evaluation, report"),
+    ("make-dataset", "dgfusion.commands.make_dataset", "write a synthetic nuScenes-format dataset"),
+    ("create-infos", "dgfusion.commands.create_infos", "read a nuScenes root once and write the info file"),
+    ("create-gt-database", "dgfusion.commands.create_gt_database", "write the GT-sampling database of an info file's objects"),
+    ("train", "dgfusion.commands.train", "train a detector from a named config or YAML file"),
+    ("evaluate", "dgfusion.commands.evaluate", "evaluate a checkpoint with the nuScenes devkit"),
+    ("predict", "dgfusion.commands.predict", "run a checkpoint on samples, boxes in the LiDAR frame"),
+    ("convert-checkpoint", "dgfusion.commands.convert_checkpoint", "convert an OpenPCDet TransFusion-L / BEVFusion checkpoint to ours"),
+    ("compare", "dgfusion.commands.compare", "print two evaluation runs side by side"),
+    ("profile", "dgfusion.commands.profile", "per-component latency of DGFusion and its baseline"),
+    ("visualize", "dgfusion.commands.visualize", "draw BEV, camera and instance-pair pictures"),
+    ("demo", "dgfusion.commands.demo", "the end-to-end demo: data, training, evaluation, report"),
 )
 
 

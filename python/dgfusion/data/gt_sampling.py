@@ -30,7 +30,6 @@ per-item generator.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from dataclasses import dataclass
@@ -283,25 +282,3 @@ def create_gt_database(
     records = resolve_infos(data_root, infos, split, work_dir=None)
     db = build_gt_database(records, data_root, num_sweeps=num_sweeps, close_radius=close_radius, progress=progress)
     return write_gt_database(db, Path(out) if out else Path(data_root) / f"dgfusion_gt_database_{split}")
-
-
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data-root", required=True, help="nuScenes-format data root")
-    parser.add_argument("--infos", help="info file (default: found in or created from the data root)")
-    parser.add_argument("--split", default="train", help="split whose infos are read when --infos is absent (default: train)")
-    parser.add_argument("--out", help="database folder (default: DATA_ROOT/dgfusion_gt_database_<split>)")
-    parser.add_argument("--num-sweeps", type=int, default=10, help="sweeps per object cloud, keyframe included (default 10); "
-                        "must equal the training config's data.num_sweeps")
-    parser.add_argument("--close-radius", type=float, default=1.0, help="ego points removed as in training (default 1.0)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def run(args: argparse.Namespace) -> int:
-    path = create_gt_database(
-        args.data_root, infos=args.infos, split=args.split, out=args.out, num_sweeps=args.num_sweeps,
-        close_radius=args.close_radius, progress=not args.no_progress,
-    )
-    meta = json.loads((path / META_FILE).read_text())
-    counts = ", ".join(f"{k} {v}" for k, v in meta["objects_per_class"].items() if v)
-    print(f"wrote {meta['num_objects']} objects ({meta['num_points']} points) to {path}: {counts}")
-    return 0

@@ -19,7 +19,6 @@ modules compute from the config.
 
 from __future__ import annotations
 
-import argparse
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -214,16 +213,3 @@ def check_complete(conv: Conversion, src: str | Path, config_name: str) -> None:
 
 def _few(keys: list[str], n: int = 5) -> str:
     return ", ".join(keys[:n]) + (f" (+{len(keys) - n} more)" if len(keys) > n else "")
-
-
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--from", dest="source_format", required=True, choices=("openpcdet",), help="the source's layout")
-    parser.add_argument("input", help="the source checkpoint (.pth)")
-    parser.add_argument("output", help="our checkpoint to write")
-    parser.add_argument("--config", required=True, help="named config or YAML of the target model (e.g. bevfusion_paper)")
-    parser.add_argument("--allow-partial", action="store_true", help="convert what maps; list the rest instead of failing")
-
-
-def run(args: argparse.Namespace) -> int:
-    convert_checkpoint(args.input, args.output, args.config, allow_partial=args.allow_partial)
-    return 0

@@ -11,7 +11,6 @@ samples and their mean sizes (:mod:`dgfusion.models.instance.activity`).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 from pathlib import Path
@@ -170,27 +169,3 @@ def evaluate(
         print(to_markdown(evaluate_breakdown(load_nusc(data_root, version), results_path, devkit_set, out, sample_tokens=tokens)))
     print(f"results: {results_path}\nmetrics: {out / 'metrics.json'}")
     return summary
-
-
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", help="a named config or a YAML file (the one the checkpoint was trained with)")
-    parser.add_argument("checkpoint", help="checkpoint file (e.g. WORK_DIR/latest.pth)")
-    parser.add_argument("--data-root", required=True, help="nuScenes-format data root")
-    parser.add_argument("--infos", help="info file of the eval split (default: found in or created from the data root)")
-    parser.add_argument("--out", help="output folder (default: next to the checkpoint)")
-    parser.add_argument("--eval-set", default="val", help="split to evaluate: val, mini_val, or a custom split name")
-    parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
-    parser.add_argument("--batch-size", type=int, default=1)
-    parser.add_argument("--workers", type=int, default=0, help="data-loader workers")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--breakdown", action="store_true", help="also mAP/NDS by distance, visibility, volume, hardness and recall")
-
-
-def run(args: argparse.Namespace) -> int:
-    from dgfusion.config import load_config
-    evaluate(
-        load_config(args.config), args.checkpoint, args.data_root, infos=args.infos, out_dir=args.out,
-        eval_set=args.eval_set, device=args.device, batch_size=args.batch_size, workers=args.workers,
-        progress=not args.no_progress, breakdown=args.breakdown,
-    )
-    return 0

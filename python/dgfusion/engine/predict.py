@@ -7,8 +7,6 @@ writes ``{token: {"boxes": [[9 floats], ...], "scores": [...], "labels": [...],
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -108,32 +106,3 @@ def format_detections(token: str, det: Detections, limit: int = 20) -> str:
         values = " ".join(f"{v:6.2f}" for v in det.boxes[i].tolist())
         lines.append(f"  {name:<20s}  {float(det.scores[i]):.3f}  {values}")
     return "\n".join(lines)
-
-
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", help="a named config or a YAML file (the one the checkpoint was trained with)")
-    parser.add_argument("checkpoint", help="checkpoint file")
-    parser.add_argument("--data-root", required=True, help="nuScenes-format data root")
-    parser.add_argument("--infos", help="info file holding the samples (default: found in or created from the data root)")
-    parser.add_argument("--split", help="split whose infos are searched when --infos is absent (default: all with --samples, else val)")
-    parser.add_argument("--samples", nargs="+", metavar="TOKEN", help="sample tokens (default: the whole split)")
-    parser.add_argument("--out", help="write the boxes as JSON here instead of printing them")
-    parser.add_argument("--score-threshold", type=float, default=0.0, help="keep boxes scoring at least this, in [0, 1] (default 0)")
-    parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
-
-
-def run(args: argparse.Namespace) -> int:
-    from dgfusion.config import load_config
-    tokens, dets = predict_with_tokens(
-        load_config(args.config), args.checkpoint, args.data_root, samples=args.samples, infos=args.infos,
-        split=args.split, device=args.device, score_threshold=args.score_threshold,
-    )
-    if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(detections_to_json(tokens, dets)))
-        print(f"wrote boxes of {len(tokens)} samples to {out}")
-    else:
-        for token, det in zip(tokens, dets):
-            print(format_detections(token, det))
-    return 0

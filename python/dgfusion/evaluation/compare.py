@@ -9,7 +9,6 @@ row per metric found in both runs and a ``+`` column ``B - A``, like the paper's
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from dataclasses import dataclass
@@ -124,31 +123,18 @@ def format_table(rows: list[Row], name_a: str, name_b: str) -> str:
     return "\n".join(lines)
 
 
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_a", metavar="RUN_A", help="metrics JSON or evaluation folder of the first run (the reference)")
-    parser.add_argument("run_b", metavar="RUN_B", help="metrics JSON or evaluation folder of the second run")
-    parser.add_argument("--names", nargs=2, metavar=("A", "B"), help="column names (default: the run paths)")
-    parser.add_argument("--out", type=Path, help="also write the table as markdown to this file")
-    parser.add_argument("--json", type=Path, help="also write the rows as JSON to this file")
-
-
-def run(args: argparse.Namespace) -> int:
-    name_a, name_b = args.names or (Path(args.run_a).name, Path(args.run_b).name)
-    metrics_a, metrics_b = load_metrics(args.run_a), load_metrics(args.run_b)
+def compare_runs(run_a: str | Path, run_b: str | Path) -> list[Row]:
+    """The rows of :func:`compare_metrics` for two runs (see :func:`load_metrics`); ``ValueError`` when they share no metric."""
+    metrics_a, metrics_b = load_metrics(run_a), load_metrics(run_b)
     if not metrics_a.keys() & metrics_b.keys():
-        raise ValueError(f"compare: {args.run_a} and {args.run_b} have no metric in common")
-    rows = compare_metrics(metrics_a, metrics_b)
-    table = format_table(rows, name_a, name_b)
-    print(table)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(table + "\n")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        known = lambda v: None if math.isnan(v) else v  # noqa: E731 (strict JSON has no NaN)
-        payload = [{"metric": r.name, "a": known(r.a), "b": known(r.b), "diff": known(r.diff), "percent": r.score} for r in rows]
-        args.json.write_text(json.dumps(payload, indent=2))
-    return 0
+        raise ValueError(f"compare: {run_a} and {run_b} have no metric in common")
+    return compare_metrics(metrics_a, metrics_b)
+
+
+def rows_to_json(rows: list[Row]) -> list[dict]:
+    """``[{"metric", "a", "b", "diff", "percent"}]``; a metric missing from a run is ``null`` (strict JSON has no NaN)."""
+    known = lambda v: None if math.isnan(v) else v  # noqa: E731
+    return [{"metric": r.name, "a": known(r.a), "b": known(r.b), "diff": known(r.diff), "percent": r.score} for r in rows]
 
 
 def _num(value: float, digits: int, signed: bool = False) -> str:

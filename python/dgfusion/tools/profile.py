@@ -28,7 +28,6 @@ times them at full load; a trained ``--checkpoint`` gives the real load.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
 import json
@@ -447,49 +446,50 @@ def write_profile(result: dict, out_dir: str | Path) -> tuple[Path, Path]:
 # --------------------------------------------------------------------------- command
 
 
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("config", help="named config or YAML (DGFusion: its baseline is profiled alongside; LiDAR-only: alone)")
-    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    parser.add_argument("--checkpoint", help="weights of DGFusion or of the baseline (shared weights go to both)")
-    parser.add_argument("--repeats", type=int, default=10, help="timed forwards (median; default 10)")
-    parser.add_argument("--warmup", type=int, default=3, help="untimed forwards first (default 3)")
-    parser.add_argument("--data-root", help="nuScenes-format data (default: a tiny synthetic dataset in a temp dir)")
-    parser.add_argument("--infos", help="info file (default: found in or created from the data root)")
-    parser.add_argument("--split", default="val", help="split of the profiled sample (default: val)")
-    parser.add_argument("--index", type=int, default=0, help="sample index (default: 0)")
-    parser.add_argument("--gamma", type=float, help="override the proposal score threshold, in [0, 1] (0: full load when untrained)")
-    parser.add_argument("--threads", type=int, help="CPU threads of torch and of the Rust kernels, >= 1 (default: their own)")
-    parser.add_argument("--out", help="also write profile.json and profile.md into this folder")
+def run_profile(
+    config: str | Path,
+    *,
+    device: str = "cpu",
+    checkpoint: str | Path | None = None,
+    repeats: int = 10,
+    warmup: int = 3,
+    data_root: str | Path | None = None,
+    infos: str | Path | None = None,
+    split: str = "val",
+    index: int = 0,
+    gamma: float | None = None,
+    threads: int | None = None,
+) -> dict:
+    """What ``dgfusion profile`` measures: :func:`profile_pair` of a named config or YAML (its DGFusion
+    form, :func:`dgfusion_config`), or :func:`profile_single` of a LiDAR-only one.
 
-
-def run(args: argparse.Namespace) -> int:
+    The sample is ``split[index]`` of ``data_root``, or of a tiny synthetic dataset made in a temp
+    dir. ``gamma`` overrides the proposal score threshold; ``threads`` sets the CPU threads of
+    torch and of the Rust kernels (for the rest of the process). The options are checked before
+    any data is made.
+    """
     import dataclasses
 
     from dgfusion.checks import at_least
     from dgfusion.config import load_config
     from dgfusion.engine.distributed import resolve_device
 
-    resolve_device(args.device)
-    at_least("--threads", args.threads, 1)
-    cfg = load_config(args.config)
+    resolve_device(device)
+    at_least("--threads", threads, 1)
+    cfg = load_config(config)
     lidar_only = cfg.camera is None
-    if lidar_only and args.gamma is not None:
+    if lidar_only and gamma is not None:
         raise ValueError(f"profile: --gamma given but config {cfg.name!r} is LiDAR-only (no instance modules)")
     cfg = cfg if lidar_only else dgfusion_config(cfg)
-    if args.gamma is not None:
-        cfg.dgfusion = dataclasses.replace(cfg.dgfusion, gamma=float(args.gamma))  # checked like the config
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-        ops.set_num_threads(args.threads)
-    with _dataset_for(cfg, args.data_root, args.infos, args.split) as dataset:
-        result = (profile_single if lidar_only else profile_pair)(
-            cfg, dataset, device=args.device, checkpoint=args.checkpoint,
-            repeats=args.repeats, warmup=args.warmup, index=args.index,
+    if gamma is not None:
+        cfg.dgfusion = dataclasses.replace(cfg.dgfusion, gamma=float(gamma))  # checked like the config
+    if threads is not None:
+        torch.set_num_threads(threads)
+        ops.set_num_threads(threads)
+    with _dataset_for(cfg, data_root, infos, split) as dataset:
+        return (profile_single if lidar_only else profile_pair)(
+            cfg, dataset, device=device, checkpoint=checkpoint, repeats=repeats, warmup=warmup, index=index,
         )
-    print(to_markdown(result))
-    if args.out:
-        write_profile(result, args.out)
-    return 0
 
 
 @contextlib.contextmanager
