@@ -65,7 +65,7 @@ from dgfusion.engine.distributed import (
     cleanup,
     init_distributed,
 )
-from dgfusion.engine.optim import build_optimizer, build_scheduler
+from dgfusion.engine.optim import StepSchedule, build_optimizer, build_scheduler
 from dgfusion.structures import Batch, collate
 
 
@@ -142,188 +142,273 @@ def fit(
     ``{"kind": "epoch", "epoch", "step", "loss", "checkpoint"}`` after each epoch and
     the ``start_records`` first. ``epoch`` is 1-based in records.
     """
-    tc = cfg.train
     ctx = ctx or init_distributed(None)
     work_dir = Path(work_dir)
-    # every rank checks (they all stop alike); no rank writes before the DDP set-up below syncs them
-    _check_start(work_dir, resume, overwrite, stop_at_step)
-    if ctx.is_main:
-        if overwrite:
-            _remove_run(work_dir)
-        ckpt_io.remove_orphans(work_dir)  # what a save killed part-way left
-    device = ctx.device
-    _seed_all(tc.seed + ctx.rank)
-    model.to(device)
-    optimizer = build_optimizer(model, tc)
-
-    sampler = ResumableSampler(dataset, ctx.world_size, ctx.rank, seed=tc.seed)
-    steps_per_epoch = math.ceil(len(sampler) / tc.batch_size)
-    if steps_per_epoch == 0:
-        raise ValueError("training dataset is empty")
-    total_steps = tc.epochs * steps_per_epoch
-    if tc.max_steps is not None:
-        total_steps = min(total_steps, tc.max_steps)
-    scheduler = build_scheduler(optimizer, tc, total_steps)
-    amp = tc.amp and device.type == "cuda"
-    scaler = torch.amp.GradScaler("cuda", enabled=amp and tc.amp_dtype == "float16")
-
-    start_epoch, epoch_step, step = 0, 0, 0
-    last_ckpt: Path | None = None
+    _prepare_work_dir(work_dir, resume, overwrite, stop_at_step, ctx)
+    _seed_all(cfg.train.seed + ctx.rank)
+    model.to(ctx.device)
+    run = _Run.start(model, dataset, cfg, ctx, work_dir)
     if resume:
-        path = work_dir / ckpt_io.LATEST if resume is True else Path(resume)
-        if resume is True and not path.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint to resume from ({path} does not exist)")
+        run.restore(_resume_path(work_dir, resume))
+    net = _distributed(model, cfg, ctx)  # what the steps run: DDP around ``model`` under torchrun
+    loader = _loader(dataset, run.sampler, cfg.train, ctx.device, workers, collate_fn)
+    logger = _Logger(work_dir, enabled=ctx.is_main, resumed_at=run.step if resume else None)
+    if ctx.is_main:
+        work_dir.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, work_dir / "config.yaml")
+    for rec in () if resume else start_records:
+        logger.record(rec)
+    try:
+        result = _train_epochs(run, net, loader, logger, stop_at_step, progress)
+    finally:
+        logger.close()
+    broadcast_buffers(model, ctx)
+    return result
+
+
+# --------------------------------------------------------------------------- the run's state
+
+
+@dataclass
+class _Run:
+    """What a run's steps update and its checkpoints hold, and where it stands.
+
+    ``epoch`` (0-based) and ``epoch_step`` (optimiser steps done in it) place the run in its
+    schedule, ``step`` counts all optimiser steps; ``model`` is the bare module (not DDP).
+    """
+
+    cfg: DetectorConfig
+    ctx: DistContext
+    work_dir: Path
+    model: nn.Module
+    params: list[torch.Tensor]
+    optimizer: torch.optim.Optimizer
+    scheduler: StepSchedule
+    scaler: torch.amp.GradScaler
+    amp: bool
+    sampler: ResumableSampler
+    steps_per_epoch: int
+    total_steps: int
+    epoch: int = 0
+    epoch_step: int = 0
+    step: int = 0
+    last_checkpoint: Path | None = None
+    history: list[float] = field(default_factory=list)  # each step's mean loss
+
+    @classmethod
+    def start(cls, model: nn.Module, dataset: Dataset, cfg: DetectorConfig, ctx: DistContext, work_dir: Path) -> _Run:
+        """A run at step 0: optimiser, this rank's sample order, the schedule over the run's steps, the GradScaler."""
+        tc = cfg.train
+        optimizer = build_optimizer(model, tc)
+        sampler = ResumableSampler(dataset, ctx.world_size, ctx.rank, seed=tc.seed)
+        steps_per_epoch = math.ceil(len(sampler) / tc.batch_size)
+        if steps_per_epoch == 0:
+            raise ValueError("training dataset is empty")
+        total_steps = tc.epochs * steps_per_epoch
+        if tc.max_steps is not None:
+            total_steps = min(total_steps, tc.max_steps)
+        amp = tc.amp and ctx.device.type == "cuda"
+        return cls(
+            cfg=cfg, ctx=ctx, work_dir=work_dir, model=model, params=[p for p in model.parameters() if p.requires_grad],
+            optimizer=optimizer, scheduler=build_scheduler(optimizer, tc, total_steps),
+            scaler=torch.amp.GradScaler("cuda", enabled=amp and tc.amp_dtype == "float16"), amp=amp,
+            sampler=sampler, steps_per_epoch=steps_per_epoch, total_steps=total_steps,
+        )  # fmt: skip
+
+    def restore(self, path: Path) -> None:
+        """Continues from checkpoint ``path``: weights, optimiser, schedule, scaler, this rank's RNGs, the position."""
         state = ckpt_io.load_checkpoint(path)
-        ckpt_io.check_compatible(state, model, cfg.name, source=f"checkpoint {path}")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        scaler.load_state_dict(state["scaler"])
-        start_epoch, epoch_step, step = int(state["epoch"]), int(state["epoch_step"]), int(state["step"])
-        if ctx.rank < len(state["rng"]):
-            ckpt_io.restore_rng_state(state["rng"][ctx.rank])
-        _check_same_batches(state, tc, path)
-        if int(state.get("world_size", 1)) != ctx.world_size and ctx.is_main:
+        ckpt_io.check_compatible(state, self.model, self.cfg.name, source=f"checkpoint {path}")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        self.epoch, self.epoch_step, self.step = int(state["epoch"]), int(state["epoch_step"]), int(state["step"])
+        if self.ctx.rank < len(state["rng"]):
+            ckpt_io.restore_rng_state(state["rng"][self.ctx.rank])
+        _check_same_batches(state, self.cfg.train, path)
+        if int(state.get("world_size", 1)) != self.ctx.world_size and self.ctx.is_main:
             print(
-                f"warning: resuming a {state.get('world_size')}-process run with {ctx.world_size} processes; "
+                f"warning: resuming a {state.get('world_size')}-process run with {self.ctx.world_size} processes; "
                 "the sample order after resuming differs from the original run",
                 file=sys.stderr,
             )
-        last_ckpt = path
+        self.last_checkpoint = path
 
-    raw_model = model
-    if ctx.distributed:
-        find_unused = tc.find_unused_parameters if tc.find_unused_parameters is not None else cfg.dgfusion is not None
-        model = DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=find_unused
-        )
+    def save(self, name: str) -> None:
+        """Checkpoint ``work_dir/name`` of the run where it stands, and ``latest.pth`` pointing to it.
 
-    generator = torch.Generator()
-    loader = DataLoader(
+        Every rank takes part (RNG states gathered, weights checked); rank 0 writes.
+        """
+        rng = all_gather_objects(ckpt_io.capture_rng_state(), self.ctx)
+        path = self.work_dir / name
+        ckpt_io.assert_finite(self.model)  # on every rank (their weights agree), so all stop together
+        if self.ctx.is_main:
+            state = {
+                "format": ckpt_io.FORMAT,
+                "config_name": self.cfg.name,
+                "config": to_dict(self.cfg),
+                "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(),
+                "scaler": self.scaler.state_dict(),
+                "rng": rng,
+                "epoch": self.epoch,
+                "epoch_step": self.epoch_step,
+                "step": self.step,
+                "total_steps": self.total_steps,
+                "world_size": self.ctx.world_size,
+            }
+            ckpt_io.save_checkpoint(state, path)
+            ckpt_io.update_latest(self.work_dir, path)
+        barrier(self.ctx)
+        self.last_checkpoint = path
+
+    def stopped(self, stop_at_step: int | None) -> bool:
+        """Whether the run has done its steps, or those asked for by ``stop_at_step``."""
+        return self.step >= self.total_steps or (stop_at_step is not None and self.step >= stop_at_step)
+
+    def result(self) -> TrainResult:
+        return TrainResult(self.step, self.epoch, self.last_checkpoint, self.history)
+
+
+def _distributed(model: nn.Module, cfg: DetectorConfig, ctx: DistContext) -> nn.Module:
+    """``model`` in DDP when the run is distributed; unused parameters are looked for by default with DGFusion."""
+    if not ctx.distributed:
+        return model
+    tc, device = cfg.train, ctx.device
+    find_unused = tc.find_unused_parameters if tc.find_unused_parameters is not None else cfg.dgfusion is not None
+    return DistributedDataParallel(
+        model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=find_unused
+    )
+
+
+def _loader(
+    dataset: Dataset,
+    sampler: ResumableSampler,
+    tc: TrainConfig,
+    device: torch.device,
+    workers: int,
+    collate_fn: Callable[[list[Any]], Batch],
+) -> DataLoader:
+    """The batches of ``sampler``'s order; its ``generator`` (worker seeds) is seeded per epoch by the loop."""
+    return DataLoader(
         dataset,
         batch_size=tc.batch_size,
         sampler=sampler,
         num_workers=workers,
         collate_fn=collate_fn,
         pin_memory=device.type == "cuda",
-        generator=generator,
+        generator=torch.Generator(),
         worker_init_fn=_seed_worker,
     )
-    logger = _Logger(work_dir, enabled=ctx.is_main, resumed_at=step if resume else None)
-    if ctx.is_main:
-        work_dir.mkdir(parents=True, exist_ok=True)
-        save_config(cfg, work_dir / "config.yaml")
-    for rec in () if resume else start_records:
-        logger.record(rec)
 
-    def save(name: str, epoch: int, in_epoch: int) -> Path:
-        rng = all_gather_objects(ckpt_io.capture_rng_state(), ctx)
-        path = work_dir / name
-        ckpt_io.assert_finite(raw_model)  # on every rank (their weights agree), so all stop together
-        if ctx.is_main:
-            state = {
-                "format": ckpt_io.FORMAT,
-                "config_name": cfg.name,
-                "config": to_dict(cfg),
-                "model": raw_model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(),
-                "scaler": scaler.state_dict(),
-                "rng": rng,
-                "epoch": epoch,
-                "epoch_step": in_epoch,
-                "step": step,
-                "total_steps": total_steps,
-                "world_size": ctx.world_size,
-            }
-            ckpt_io.save_checkpoint(state, path)
-            ckpt_io.update_latest(work_dir, path)
-        barrier(ctx)
-        return path
 
-    params = [p for p in raw_model.parameters() if p.requires_grad]
-    history: list[float] = []
-    result: TrainResult | None = None
+def _seed_all(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _seed_worker(worker_id: int) -> None:
+    """Data-loader workers: numpy and ``random`` follow the worker's torch seed (itself from the epoch)."""
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def _check_same_batches(state: dict, tc: TrainConfig, path: Path) -> None:
+    """A resume must keep the batch size: the position in the epoch's sample order is counted in batches."""
+    saved = state.get("config", {}).get("train", {}).get("batch_size")
+    if saved is not None and saved != tc.batch_size:
+        raise ValueError(
+            f"--resume: checkpoint {path} was trained with batch size {saved}, this run has {tc.batch_size}; "
+            f"resuming would repeat or skip samples (resume with --batch-size {saved})"
+        )
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def _train_epochs(
+    run: _Run, net: nn.Module, loader: DataLoader, logger: _Logger, stop_at_step: int | None, progress: bool
+) -> TrainResult:
+    """Trains from where ``run`` stands to the end of the schedule or ``stop_at_step``; a checkpoint
+    after each epoch and where the run stops mid-epoch."""
+    tc, is_main = run.cfg.train, run.ctx.is_main
     # A run cut short by max_steps shows one bar over its planned steps, not one per epoch.
-    step_bar = _progress(progress and ctx.is_main and total_steps < tc.epochs * steps_per_epoch, total_steps, step, "step")
+    shortened = run.total_steps < tc.epochs * run.steps_per_epoch
+    step_bar = _progress(progress and is_main and shortened, run.total_steps, run.step, "step")
     try:
-        for epoch in range(start_epoch, tc.epochs):
-            if step >= total_steps or (stop_at_step is not None and step >= stop_at_step):
-                result = TrainResult(step, epoch, last_ckpt, history)
-                break
-            sampler.set_epoch(epoch)
-            if hasattr(dataset, "set_epoch"):  # NuScenesDataset: per-(epoch, item) augmentation draws
-                dataset.set_epoch(epoch)
-            sampler.start = epoch_step * tc.batch_size
-            generator.manual_seed(tc.seed * 100_003 + epoch)
-            model.train()
-            epoch_losses: list[float] = []
+        while run.epoch < tc.epochs:
+            if run.stopped(stop_at_step):
+                return run.result()
             bar = step_bar if step_bar is not None else _progress(
-                progress and ctx.is_main, steps_per_epoch, epoch_step, f"epoch {epoch + 1}/{tc.epochs}"
+                progress and is_main, run.steps_per_epoch, run.epoch_step, f"epoch {run.epoch + 1}/{tc.epochs}"
             )
-            tic = time.perf_counter()
-            for batch in loader:
-                batch = batch.to(device, non_blocking=True)
-                lr = optimizer.param_groups[0]["lr"]  # the rate this step uses, before the scheduler moves on
-                values, grad_norm = _train_step(model, batch, optimizer, scaler, params, tc, amp, ctx, step + 1, last_ckpt)
-                activity = _step_activity(raw_model, ctx)
-                scheduler.step()
-                step += 1
-                epoch_step += 1
-                history.append(values["loss"])
-                epoch_losses.append(values["loss"])
-                toc = time.perf_counter()
-                speed = batch.batch_size * ctx.world_size / max(toc - tic, 1e-9)
-                tic = toc
-                logger.step(step, epoch + 1, lr, values, grad_norm, speed, tc.log_interval, activity)
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{values['loss']:.4f}", samples_s=f"{speed:.2f}")
-                if step >= total_steps or (stop_at_step is not None and step >= stop_at_step):
-                    break
+            losses = _train_epoch(run, net, loader, logger, bar, stop_at_step)
             if bar is not None and bar is not step_bar:
                 bar.close()
             logger.flush_steps()
-            if epoch_step < steps_per_epoch:  # stopped mid-epoch
-                last_ckpt = save(f"step_{step}.pth", epoch, epoch_step)
-                result = TrainResult(step, epoch, last_ckpt, history)
-                break
-            epoch_step = 0
-            last_ckpt = save(f"epoch_{epoch + 1}.pth", epoch + 1, 0)
-            logger.record(
-                {"kind": "epoch", "epoch": epoch + 1, "step": step, "loss": float(np.mean(epoch_losses)), "checkpoint": str(last_ckpt)}
-            )
-            if stop_at_step is not None and step >= stop_at_step:
-                result = TrainResult(step, epoch + 1, last_ckpt, history)
-                break
+            if run.epoch_step < run.steps_per_epoch:  # stopped mid-epoch
+                run.save(f"step_{run.step}.pth")
+                return run.result()
+            run.epoch, run.epoch_step = run.epoch + 1, 0
+            run.save(f"epoch_{run.epoch}.pth")
+            loss = float(np.mean(losses))
+            logger.record({"kind": "epoch", "epoch": run.epoch, "step": run.step, "loss": loss, "checkpoint": str(run.last_checkpoint)})
+            if stop_at_step is not None and run.step >= stop_at_step:
+                return run.result()
     finally:
         if step_bar is not None:
             step_bar.close()
-        logger.close()
-    broadcast_buffers(raw_model, ctx)
-    return result or TrainResult(step, tc.epochs, last_ckpt, history)
+    return TrainResult(run.step, tc.epochs, run.last_checkpoint, run.history)  # the schedule's end
 
 
-def _train_step(
-    model: nn.Module,
-    batch: Batch,
-    optimizer: torch.optim.Optimizer,
-    scaler: torch.amp.GradScaler,
-    params: Sequence[torch.Tensor],
-    tc: TrainConfig,
-    amp: bool,
-    ctx: DistContext,
-    step: int,
-    last_ckpt: Path | None,
-) -> tuple[dict[str, float], float]:
-    """One optimiser step; returns the rank-averaged losses (``loss`` = their sum) and the gradient norm.
+def _train_epoch(run: _Run, net: nn.Module, loader: DataLoader, logger: _Logger, bar, stop_at_step: int | None) -> list[float]:
+    """The steps of epoch ``run.epoch`` from ``run.epoch_step`` on, until it ends or the run stops; returns their losses."""
+    tc, ctx, epoch = run.cfg.train, run.ctx, run.epoch
+    run.sampler.set_epoch(epoch)
+    if hasattr(loader.dataset, "set_epoch"):  # NuScenesDataset: per-(epoch, item) augmentation draws
+        loader.dataset.set_epoch(epoch)
+    run.sampler.start = run.epoch_step * tc.batch_size
+    loader.generator.manual_seed(tc.seed * 100_003 + epoch)
+    net.train()
+    losses: list[float] = []
+    tic = time.perf_counter()
+    for batch in loader:
+        batch = batch.to(ctx.device, non_blocking=True)
+        lr = run.optimizer.param_groups[0]["lr"]  # the rate this step uses, before the scheduler moves on
+        values, grad_norm = _train_step(run, net, batch)
+        activity = _step_activity(run.model, ctx)
+        run.scheduler.step()
+        run.step += 1
+        run.epoch_step += 1
+        run.history.append(values["loss"])
+        losses.append(values["loss"])
+        toc = time.perf_counter()
+        speed = batch.batch_size * ctx.world_size / max(toc - tic, 1e-9)
+        tic = toc
+        logger.step(run.step, epoch + 1, lr, values, grad_norm, speed, tc.log_interval, activity)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{values['loss']:.4f}", samples_s=f"{speed:.2f}")
+        if run.stopped(stop_at_step):
+            break
+    return losses
+
+
+def _train_step(run: _Run, net: nn.Module, batch: Batch) -> tuple[dict[str, float], float]:
+    """Optimiser step ``run.step + 1`` (the caller moves ``run`` on); returns the rank-averaged losses
+    (``loss`` = their sum) and the gradient norm.
 
     The finiteness check runs on the all-reduced losses, so every rank stops together.
     """
+    tc, ctx, optimizer, scaler, step = run.cfg.train, run.ctx, run.optimizer, run.scaler, run.step + 1
     optimizer.zero_grad(set_to_none=True)
     amp_dtype = torch.bfloat16 if tc.amp_dtype == "bfloat16" else torch.float16
-    with torch.autocast(device_type=params[0].device.type, dtype=amp_dtype, enabled=amp):
-        losses = model(batch)
+    with torch.autocast(device_type=run.params[0].device.type, dtype=amp_dtype, enabled=run.amp):
+        losses = net(batch)
     if not isinstance(losses, dict) or not losses:
         raise TypeError(f"model returned {type(losses).__name__} in training mode; expected a non-empty dict of losses")
     loss = sum(losses.values())
@@ -331,12 +416,12 @@ def _train_step(
     stats = all_reduce_sum(stats, ctx) / ctx.world_size
     values = dict(zip(["loss", *losses], stats.tolist()))
     if not all(math.isfinite(v) for v in values.values()):
-        raise NonFiniteLossError(step, values, last_ckpt)
+        raise NonFiniteLossError(step, values, run.last_checkpoint)
     scaler.scale(loss).backward()
     scaler.unscale_(optimizer)
-    grad_norm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
+    grad_norm = torch.nn.utils.clip_grad_norm_(run.params, tc.grad_clip)
     if not scaler.is_enabled() and not bool(torch.isfinite(grad_norm)):
-        raise NonFiniteLossError(step, {"grad_norm": float(grad_norm)}, last_ckpt)
+        raise NonFiniteLossError(step, {"grad_norm": float(grad_norm)}, run.last_checkpoint)
     scaler.step(optimizer)
     scaler.update()
     return values, float(grad_norm)
@@ -352,6 +437,17 @@ def _step_activity(model: nn.Module, ctx: DistContext):
     activity.update(model.last_matches)
     activity.counts = all_reduce_sum(activity.counts.to(ctx.device), ctx).cpu()
     return activity
+
+
+def _progress(enabled: bool, total: int, initial: int, desc: str):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, mininterval=1.0, file=sys.stderr)
+
+
+# --------------------------------------------------------------------------- logging
 
 
 class _Logger:
@@ -450,27 +546,6 @@ def _after_earlier_event_files(log_dir: Path) -> None:
         time.sleep(max(0.0, max(seconds) + 1 - time.time()))
 
 
-def _progress(enabled: bool, total: int, initial: int, desc: str):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, mininterval=1.0, file=sys.stderr)
-
-
-def _seed_all(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-def _seed_worker(worker_id: int) -> None:
-    """Data-loader workers: numpy and ``random`` follow the worker's torch seed (itself from the epoch)."""
-    seed = torch.initial_seed() % 2**32
-    np.random.seed(seed)
-    random.seed(seed)
-
-
 def _truncate_log(log: Path, step: int) -> None:
     """Keeps the records of ``log`` up to ``step`` (a resume trains the later steps again)."""
     kept = [line for line in log.read_text().splitlines() if _record_step(line) <= step]
@@ -486,17 +561,28 @@ def _record_step(line: str) -> float:
     return step if isinstance(step, (int, float)) else -math.inf
 
 
-def _check_same_batches(state: dict, tc: TrainConfig, path: Path) -> None:
-    """A resume must keep the batch size: the position in the epoch's sample order is counted in batches."""
-    saved = state.get("config", {}).get("train", {}).get("batch_size")
-    if saved is not None and saved != tc.batch_size:
-        raise ValueError(
-            f"--resume: checkpoint {path} was trained with batch size {saved}, this run has {tc.batch_size}; "
-            f"resuming would repeat or skip samples (resume with --batch-size {saved})"
-        )
-
-
 # --------------------------------------------------------------------------- work dir
+
+
+def _prepare_work_dir(
+    work_dir: Path, resume: bool | str | Path, overwrite: bool, stop_at_step: int | None, ctx: DistContext
+) -> None:
+    """Refuses a start that would mix two runs (:func:`_check_start`); rank 0 then deletes a replaced run
+    and what a save killed part-way left. Every rank checks (they all stop alike); no rank writes
+    before the DDP set-up syncs them."""
+    _check_start(work_dir, resume, overwrite, stop_at_step)
+    if ctx.is_main:
+        if overwrite:
+            _remove_run(work_dir)
+        ckpt_io.remove_orphans(work_dir)
+
+
+def _resume_path(work_dir: Path, resume: bool | str | Path) -> Path:
+    """The checkpoint ``resume`` names: ``work_dir/latest.pth`` for ``True``."""
+    path = work_dir / ckpt_io.LATEST if resume is True else Path(resume)
+    if resume is True and not path.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint to resume from ({path} does not exist)")
+    return path
 
 
 def _check_start(work_dir: str | Path, resume: bool | str | Path, overwrite: bool, stop_at_step: int | None) -> None:
