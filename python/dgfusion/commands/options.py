@@ -27,10 +27,11 @@ def add_infos(parser: argparse.ArgumentParser, what: str = "info file") -> None:
 
 def add_device(parser: argparse.ArgumentParser, default: str | None = None, help: str | None = None) -> None:
     """``--device cpu|cuda``; without a default, CUDA when available (:func:`dgfusion.engine.distributed.resolve_device`)."""
-    if default is None:
+    if default is None and help is None:
         help = "default: cuda when available"
     parser.add_argument("--device", choices=DEVICES, default=default, help=help)
 
 
 def add_no_progress(parser: argparse.ArgumentParser, help: str = "no progress bar") -> None:
+    """``--no-progress``: the command's progress bars stay off."""
     parser.add_argument("--no-progress", action="store_true", help=help)
