@@ -40,8 +40,8 @@ from dgfusion.fileio import ForbiddenGlobalError, atomic_write, load_data_pickle
 # What this module defined before the data stage was split up stays importable from here.
 __all__ = [
     "HARDNESS_VALUES", "INFO_FORMAT", "INFO_SCHEMA", "LIDAR_CHANNEL", "MIN_ROTATION_DET", "PER_BOX_KEYS", "RECORD_KEYS",
-    "SPLIT_FILE", "check_matrix", "configure_parser", "create_infos", "detection_label", "find_split_file",
-    "lidar_to_image", "load_infos", "open_nuscenes", "pad_intrinsics", "pose_matrix", "run", "sample_info",
+    "SPLIT_FILE", "check_matrix", "create_infos", "detection_label", "find_split_file",
+    "lidar_to_image", "load_infos", "open_nuscenes", "pad_intrinsics", "pose_matrix", "sample_info",
     "save_infos", "split_scenes", "validate_record", "wrap_angle",
 ]  # fmt: skip
 
