@@ -32,6 +32,7 @@ fn group_table(grouping: &Bound<'_, PyAny>) -> PyResult<GroupTable> {
     Ok(GroupTable::from_groups("grouping", &groups)?)
 }
 
+/// ``(eip, eip_iou, c_hip, c_hip_similarity, l_hip, l_hip_similarity)``.
 #[pyfunction]
 #[allow(clippy::too_many_arguments, clippy::type_complexity)]
 fn match_instances<'py>(
@@ -115,6 +116,11 @@ fn check_features<T: Element>(features: &PyReadonlyArray2<'_, T>, k: usize, c: u
     Ok(())
 }
 
+/// The scattered map `(C, H, W)`.
+type Forward<'py> = Bound<'py, PyAny>;
+/// The gradients of `features` `(K, C)` and of `weights` `(K,)`.
+type Backward<'py> = (Bound<'py, PyAny>, Bound<'py, PyAny>);
+
 fn forward<'py, T: Real + Element>(
     py: Python<'py>,
     bev: PyReadonlyArray3<'py, T>,
@@ -122,7 +128,7 @@ fn forward<'py, T: Real + Element>(
     cols: PyReadonlyArray1<'py, f64>,
     features: PyReadonlyArray2<'py, T>,
     weights: PyReadonlyArray1<'py, T>,
-) -> PyResult<Bound<'py, PyAny>> {
+) -> PyResult<Forward<'py>> {
     let [c, h, w] = [bev.shape()[0], bev.shape()[1], bev.shape()[2]];
     let p = plan(&rows, &cols, h, w)?;
     check_features(&features, p.cells.len(), c)?;
@@ -138,7 +144,7 @@ fn backward<'py, T: Real + Element>(
     cols: PyReadonlyArray1<'py, f64>,
     features: PyReadonlyArray2<'py, T>,
     weights: PyReadonlyArray1<'py, T>,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+) -> PyResult<Backward<'py>> {
     let [c, h, w] = [grad_out.shape()[0], grad_out.shape()[1], grad_out.shape()[2]];
     let p = plan(&rows, &cols, h, w)?;
     let k = p.cells.len();
@@ -148,54 +154,38 @@ fn backward<'py, T: Real + Element>(
     Ok((PyArray1::from_vec(py, gf).reshape([k, c])?.into_any(), PyArray1::from_vec(py, gw).into_any()))
 }
 
-#[pyfunction]
-fn four_neighbour_scatter_f32<'py>(
-    py: Python<'py>,
-    bev: PyReadonlyArray3<'py, f32>,
-    rows: PyReadonlyArray1<'py, f64>,
-    cols: PyReadonlyArray1<'py, f64>,
-    features: PyReadonlyArray2<'py, f32>,
-    weights: PyReadonlyArray1<'py, f32>,
-) -> PyResult<Bound<'py, PyAny>> {
-    guarded("four_neighbour_scatter", || forward(py, bev, rows, cols, features, weights))
+/// Binds one scatter direction (`forward` or `backward`, generic over the element type)
+/// as `$f32` and `$f64`: pyo3 functions cannot be generic, and the Python wrapper picks
+/// the name by dtype. The arguments named here are the Python argument names.
+macro_rules! f32_and_f64 {
+    ($op:literal, $body:ident($map:ident) -> $ret:ident, $f32:ident, $f64:ident) => {
+        f32_and_f64!(@one $op, $body($map) -> $ret, $f32, f32);
+        f32_and_f64!(@one $op, $body($map) -> $ret, $f64, f64);
+    };
+    (@one $op:literal, $body:ident($map:ident) -> $ret:ident, $name:ident, $t:ty) => {
+        #[pyfunction]
+        fn $name<'py>(
+            py: Python<'py>,
+            $map: PyReadonlyArray3<'py, $t>,
+            rows: PyReadonlyArray1<'py, f64>,
+            cols: PyReadonlyArray1<'py, f64>,
+            features: PyReadonlyArray2<'py, $t>,
+            weights: PyReadonlyArray1<'py, $t>,
+        ) -> PyResult<$ret<'py>> {
+            guarded($op, || $body(py, $map, rows, cols, features, weights))
+        }
+    };
 }
 
-#[pyfunction]
-fn four_neighbour_scatter_f64<'py>(
-    py: Python<'py>,
-    bev: PyReadonlyArray3<'py, f64>,
-    rows: PyReadonlyArray1<'py, f64>,
-    cols: PyReadonlyArray1<'py, f64>,
-    features: PyReadonlyArray2<'py, f64>,
-    weights: PyReadonlyArray1<'py, f64>,
-) -> PyResult<Bound<'py, PyAny>> {
-    guarded("four_neighbour_scatter", || forward(py, bev, rows, cols, features, weights))
-}
+f32_and_f64!("four_neighbour_scatter", forward(bev) -> Forward, four_neighbour_scatter_f32, four_neighbour_scatter_f64);
+f32_and_f64!(
+    "four_neighbour_scatter_backward",
+    backward(grad_out) -> Backward,
+    four_neighbour_scatter_backward_f32,
+    four_neighbour_scatter_backward_f64
+);
 
-#[pyfunction]
-fn four_neighbour_scatter_backward_f32<'py>(
-    py: Python<'py>,
-    grad_out: PyReadonlyArray3<'py, f32>,
-    rows: PyReadonlyArray1<'py, f64>,
-    cols: PyReadonlyArray1<'py, f64>,
-    features: PyReadonlyArray2<'py, f32>,
-    weights: PyReadonlyArray1<'py, f32>,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    guarded("four_neighbour_scatter_backward", || backward(py, grad_out, rows, cols, features, weights))
-}
-
-#[pyfunction]
-fn four_neighbour_scatter_backward_f64<'py>(
-    py: Python<'py>,
-    grad_out: PyReadonlyArray3<'py, f64>,
-    rows: PyReadonlyArray1<'py, f64>,
-    cols: PyReadonlyArray1<'py, f64>,
-    features: PyReadonlyArray2<'py, f64>,
-    weights: PyReadonlyArray1<'py, f64>,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    guarded("four_neighbour_scatter_backward", || backward(py, grad_out, rows, cols, features, weights))
-}
-
+/// ``(logits, channels, cells)``, each ``(len(groups), k')``.
 #[pyfunction]
 #[allow(clippy::type_complexity)]
 fn heatmap_peaks<'py>(
@@ -226,7 +216,7 @@ fn heatmap_peaks<'py>(
     })
 }
 
-/// `bev` is `(C, H, W)`, or `(H, W, C)` when `channels_last`.
+/// ``(M, C)`` samples of ``bev`` (``(C, H, W)``, or ``(H, W, C)`` when ``channels_last``).
 #[pyfunction]
 fn bilinear_sample<'py>(
     py: Python<'py>,
