@@ -1,6 +1,7 @@
 """Type stubs of the compiled extension ``dgfusion._core`` (use the wrappers in ``dgfusion.ops``).
 
 Arrays are C-contiguous numpy arrays of the dtype shown; the wrappers convert and validate.
+Written by scripts/gen_core_stub.py from the bindings: edit those (or its type table), not this file.
 """
 
 import numpy as np
@@ -13,7 +14,6 @@ __version__: str
 def points_to_depth_maps(
     points: npt.NDArray[np.float32], lidar2image: npt.NDArray[np.float32], image_size: list[int]
 ) -> npt.NDArray[np.float32]: ...
-
 def _panic_probe(in_pool: bool) -> None:
     """Panics in Rust (on this thread or in the kernels' pool): raises ``RuntimeError`` (tests only)."""
 
@@ -52,9 +52,14 @@ def get_num_threads() -> int: ...
 
 # --- SIMD path (see dgfusion.ops.simd) ---
 
-def simd_path() -> str: ...
-def simd_paths() -> list[str]: ...
-def simd_kernels() -> list[tuple[str, str | None]]: ...
+def simd_path() -> str:
+    """The path every kernel takes in this process."""
+
+def simd_paths() -> list[str]:
+    """The paths this CPU runs, slowest first."""
+
+def simd_kernels() -> list[tuple[str, str | None]]:
+    """``{site: path}`` of every dispatch site (``module.kernel``), the path it last ran, or ``None``."""
 
 # --- instance (heatmap peaks, DIPM matching, four-neighbour scatter) ---
 

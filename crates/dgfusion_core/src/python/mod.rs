@@ -5,6 +5,10 @@
 //! Every binding runs its body in [`guarded`], so a panic that still happens (a bug)
 //! reaches Python as a `RuntimeError` naming the op, never as pyo3's
 //! `PanicException` (a `BaseException` that `except Exception` lets through).
+//!
+//! The `///` comment of a `#[pyfunction]` is its Python docstring, copied into the
+//! stub `_core.pyi` by `scripts/gen_core_stub.py` (with the argument names and
+//! defaults of its signature); `//` comments are for Rust readers.
 
 use std::any::Any;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -95,8 +99,8 @@ fn recycled_array3<'py, T: Element + Recyclable + Sync>(
     }
 }
 
-/// Panics inside [`guarded`], on the calling thread or in a job of the kernels' pool:
-/// the tests' view of the binding edge, which no input of a real op reaches.
+/// Panics in Rust (on this thread or in the kernels' pool): raises ``RuntimeError`` (tests only).
+// The tests' view of the binding edge ([`guarded`]), which no input of a real op reaches.
 #[pyfunction]
 fn _panic_probe(in_pool: bool) -> PyResult<()> {
     guarded("_panic_probe", || {

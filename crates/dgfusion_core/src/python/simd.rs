@@ -16,7 +16,7 @@ fn simd_paths() -> Vec<&'static str> {
     simd::available().into_iter().map(|p| p.name()).collect()
 }
 
-/// `{site: path}` of every dispatch site (`module.kernel`), the path it last ran, or `None`.
+/// ``{site: path}`` of every dispatch site (``module.kernel``), the path it last ran, or ``None``.
 #[pyfunction]
 fn simd_kernels() -> Vec<(&'static str, Option<&'static str>)> {
     simd::taken().into_iter().map(|(site, path)| (site.name(), path.map(simd::Path::name))).collect()
