@@ -14,6 +14,13 @@
    by the mean at its range (LSS pools more frustum points into near cells), trained and at
    initialisation (about 1). It draws ``camera_bev.png`` in ``--out``: that range-normalised
    ``||F_C||`` of one unseen sample with its GT boxes, at initialisation and trained.
+   ``--camera-set KEY=VALUE`` (repeatable) overrides a dotted key of that config, the value
+   read as YAML (``camera.use_depth_hints=true``, ``data.image_size=[128,352]``);
+   ``--camera-source-size H W`` renders its synthetic cameras at another size (default
+   96 176, the size ``bevfusion_small``'s 64 x 176 input is cropped from).
+
+``--reuse-data`` keeps synthetic data already in ``--out`` that was made with the same
+arguments (the generator is deterministic), so that runs of several variants render it once.
 
     python benchmarks/learn_check.py --out /tmp/learn_check [--overfit-steps 300] [--short-steps 400] [--camera-steps 400]
 
@@ -31,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
 from dgfusion.config import DetectorConfig, merge
 from dgfusion.configs import get_config
@@ -59,6 +67,17 @@ class CameraOnlyBEVFusion(BEVFusion):
     def extract_lidar(self, batch: Batch) -> torch.Tensor:
         grid = self.bev_grid
         return batch.images.new_zeros(batch.batch_size, self.cfg.lidar.out_channels, grid.height, grid.width)
+
+
+def synthetic(out_dir: Path, reuse: bool, **kwargs) -> Path:
+    """``make_dataset(out_dir, **kwargs)``; with ``reuse`` an existing one of the same arguments is kept
+    (``splits.json``, written last, records them)."""
+    splits = out_dir / "splits.json"
+    if reuse and splits.is_file():
+        made = json.loads(splits.read_text()).get("generator", {})
+        if all(made.get(k) == (list(v) if isinstance(v, tuple) else v) for k, v in kwargs.items()):
+            return out_dir
+    return make_dataset(out_dir, overwrite=True, **kwargs)
 
 
 def train(model: torch.nn.Module, cfg: DetectorConfig, data_root: Path, records: list, work: Path) -> dict:
@@ -112,8 +131,8 @@ def train_and_eval(
     return res
 
 
-def overfit(out: Path, steps: int) -> dict:
-    root = make_dataset(out / "data_overfit", scenes=2, samples_per_scene=2, seed=1, overwrite=True)
+def overfit(out: Path, steps: int, reuse: bool = False) -> dict:
+    root = synthetic(out / "data_overfit", reuse, scenes=2, samples_per_scene=2, seed=1)
     records = create_infos(root, "v1.0-mini", "train")
     def richness(r):  # most classes, then most boxes, among the evaluable (labelled, with points) GT
         valid = r["valid_flag"] & (r["gt_labels"] >= 0)
@@ -134,8 +153,8 @@ def overfit(out: Path, steps: int) -> dict:
     return res
 
 
-def short_run(out: Path, steps: int) -> dict:
-    root = make_dataset(out / "data_short", scenes=4, samples_per_scene=4, seed=2, overwrite=True)
+def short_run(out: Path, steps: int, reuse: bool = False) -> dict:
+    root = synthetic(out / "data_short", reuse, scenes=4, samples_per_scene=4, seed=2)
     train_records = create_infos(root, "v1.0-mini", "train")
     val_records = create_infos(root, "v1.0-mini", "val")
     return train_and_eval(short_config(steps), root, train_records, val_records, "mini_val", out / "work_short")
@@ -149,12 +168,19 @@ def short_config(steps: int) -> DetectorConfig:
     )  # fmt: skip
 
 
-def camera_only(out: Path, steps: int) -> dict:
-    """Camera-only model trained like the short run, evaluated on scenes of another generator seed."""
-    train_root = make_dataset(out / "data_short", scenes=4, samples_per_scene=4, seed=2, overwrite=True)
-    eval_root = make_dataset(out / "data_camera_eval", scenes=3, samples_per_scene=4, seed=3, overwrite=True)
+SOURCE_SIZE = (96, 176)  # the synthetic cameras' (H, W) of the short run
+
+
+def camera_only(
+    out: Path, steps: int, overrides: dict | None = None, source_size: tuple[int, int] = SOURCE_SIZE, reuse: bool = False
+) -> dict:
+    """Camera-only model trained like the short run (its config with ``overrides`` merged), evaluated on
+    scenes of another generator seed; both data sets rendered at ``source_size`` (H, W)."""
+    tag = "" if tuple(source_size) == SOURCE_SIZE else f"_{source_size[0]}x{source_size[1]}"
+    train_root = synthetic(out / f"data_short{tag}", reuse, scenes=4, samples_per_scene=4, seed=2, image_size=source_size)
+    eval_root = synthetic(out / f"data_camera_eval{tag}", reuse, scenes=3, samples_per_scene=4, seed=3, image_size=source_size)
     eval_records = create_infos(eval_root, "v1.0-mini", "train")  # unseen: every sample of another seed's train split
-    cfg = short_config(steps)
+    cfg = merge(short_config(steps), overrides or {})
     torch.manual_seed(cfg.train.seed)
     model = CameraOnlyBEVFusion(cfg)
     eval_ds = build_dataset(cfg, eval_root, eval_records, split="mini_train", training=False)
@@ -286,23 +312,46 @@ def draw_camera_bev(path: Path, sample, grid: BevGrid, energies: dict[str, np.nd
     return path
 
 
+def dotted_overrides(items: list[str]) -> dict:
+    """``["a.b=1", "a.c=[2, 3]"]`` -> ``{"a": {"b": 1, "c": [2, 3]}}`` (values read as YAML)."""
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--camera-set: expected KEY=VALUE, got {item!r}")
+        *parents, leaf = key.split(".")
+        node = out
+        for name in parents:
+            node = node.setdefault(name, {})
+        node[leaf] = yaml.safe_load(value)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--overfit-steps", type=int, default=300)
     parser.add_argument("--short-steps", type=int, default=400)
     parser.add_argument("--camera-steps", type=int, default=0, help="train and check the camera-only model (0: skip)")
+    parser.add_argument("--camera-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="dotted override of the camera-only config, value as YAML (repeatable)")
+    parser.add_argument("--camera-source-size", type=int, nargs=2, default=SOURCE_SIZE, metavar=("H", "W"),
+                        help="synthetic camera size of the camera-only data (default: 96 176)")
+    parser.add_argument("--reuse-data", action="store_true", help="keep synthetic data in --out made with the same arguments")
     parser.add_argument("--skip", choices=("overfit", "short"), action="append", default=[])
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     args.out.mkdir(parents=True, exist_ok=True)
     report = {}
     if "overfit" not in args.skip:
-        report["overfit"] = overfit(args.out, args.overfit_steps)
+        report["overfit"] = overfit(args.out, args.overfit_steps, args.reuse_data)
     if "short" not in args.skip:
-        report["short"] = short_run(args.out, args.short_steps)
+        report["short"] = short_run(args.out, args.short_steps, args.reuse_data)
     if args.camera_steps > 0:
-        report["camera"] = camera_only(args.out, args.camera_steps)
+        report["camera"] = camera_only(
+            args.out, args.camera_steps, dotted_overrides(args.camera_set), tuple(args.camera_source_size), args.reuse_data
+        )
+        report["camera"]["overrides"] = args.camera_set
     (args.out / "learn_check.json").write_text(json.dumps(report, indent=2))
     print(f"\n{'run':<10}{'steps':>7}{'train s':>9}{'loss first':>12}{'loss last':>11}{'ratio':>7}{'mAP':>8}{'mAP*':>8}{'NDS':>8}{'eval n':>8}")
     for name, r in report.items():
@@ -315,7 +364,8 @@ def main() -> None:
     print("mAP* = mean AP over the classes that have ground truth in the evaluated samples")
     if "camera" in report:
         cam = report["camera"]
-        print("camera only (F_L zeroed), unseen samples of another generator seed:")
+        print("camera only (F_L zeroed), unseen samples of another generator seed"
+              + (f", with {' '.join(cam['overrides'])}:" if cam["overrides"] else ":"))
         for key, rec in cam["recall_2m"].items():
             if key != "num_gt":
                 print(f"  recall at 2 m, {key}: " + ", ".join(f"{k} {v:.2f}" for k, v in rec.items()))

@@ -73,3 +73,21 @@ def test_range_normalised_contrast(lc):
     boosted[mask] *= 3.0  # objects three times their ring's energy
     assert lc.energy_contrast([boosted], [mask], grid) > 2.0
     np.testing.assert_allclose(lc.range_normalised(np.full((16, 16), 2.0), grid), 1.0)
+
+
+def test_dotted_overrides_nest_keys_and_read_values_as_yaml(lc):
+    over = lc.dotted_overrides(["camera.use_depth_hints=true", "data.image_size=[128, 352]", "camera.feature_stride=4"])
+    assert over == {"camera": {"use_depth_hints": True, "feature_stride": 4}, "data": {"image_size": [128, 352]}}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        lc.dotted_overrides(["camera.use_depth_hints"])
+
+
+def test_synthetic_reuses_only_data_of_the_same_arguments(lc, tmp_path, monkeypatch):
+    made = []
+    monkeypatch.setattr(lc, "make_dataset", lambda out, **kw: made.append(kw) or out)
+    generator = {"scenes": 4, "samples_per_scene": 4, "seed": 2, "image_size": [96, 176]}
+    (tmp_path / "splits.json").write_text(lc.json.dumps({"generator": generator}))
+    assert lc.synthetic(tmp_path, True, scenes=4, seed=2, image_size=(96, 176)) == tmp_path and not made
+    lc.synthetic(tmp_path, True, scenes=4, seed=3)  # another seed: rendered again
+    lc.synthetic(tmp_path, False, scenes=4, seed=2)  # no reuse asked
+    assert made == [{"overwrite": True, "scenes": 4, "seed": 3}, {"overwrite": True, "scenes": 4, "seed": 2}]
