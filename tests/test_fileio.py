@@ -267,8 +267,6 @@ def test_a_cache_creation_killed_part_way_is_redone_and_its_orphan_removed(tmp_p
     import multiprocessing
     import signal
 
-    import dgfusion.data.nuscenes_splits as nuscenes_splits
-
     (tmp_path / "root").mkdir()
     child = multiprocessing.get_context("fork").Process(target=_save_then_die_part_way, args=(tmp_path / "infos_train.pkl", seed))
     child.start()
@@ -276,7 +274,7 @@ def test_a_cache_creation_killed_part_way_is_redone_and_its_orphan_removed(tmp_p
     assert child.exitcode == -signal.SIGKILL
     # No truncated cache blocks the next run: only the orphaned temporary file is there.
     assert sorted(p.name for p in tmp_path.iterdir()) == [f".infos_train.pkl.tmp{child.pid}", "root"]
-    monkeypatch.setattr(nuscenes_splits, "find_version", lambda root: "v1.0-mini")
+    monkeypatch.setattr(infos_mod, "find_version", lambda root: "v1.0-mini")
     monkeypatch.setattr(infos_mod, "create_infos", lambda root, version, split, out_path: save_infos([record()], out_path) and [record()])
     assert engine_data.resolve_infos(tmp_path / "root", None, "train", tmp_path)[0]["token"] == "t0"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["infos_train.pkl", "root"]

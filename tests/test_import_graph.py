@@ -11,7 +11,9 @@ import ast
 import sys
 from pathlib import Path
 
-PACKAGE = Path(__file__).resolve().parents[1] / "python" / "dgfusion"
+import dgfusion
+
+PACKAGE = Path(dgfusion.__file__).resolve().parent  # the installed package, wherever it is
 
 # Lowest first. A module belongs to the longest prefix listed; it may import its own layer and lower ones.
 LAYERS: tuple[tuple[str, ...], ...] = (
@@ -20,6 +22,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("dgfusion.config.schema",),
     ("dgfusion.data",),
     ("dgfusion.models",),
+    ("dgfusion.engine.config",),  # the engine's stage config: the detector config holds it
     ("dgfusion.config", "dgfusion.configs"),
     ("dgfusion.evaluation",),
     ("dgfusion.engine",),
@@ -151,7 +154,7 @@ def test_the_walker_sees_a_function_level_circle(tmp_path):
     known = {"dgfusion.engine", "dgfusion.engine.train", "dgfusion.data.m"}
     assert imports("dgfusion.data.m", src, known) == {"dgfusion.engine.train"}
     assert upward_edges({"dgfusion.data.m": {"dgfusion.engine.train"}, "dgfusion.engine.train": set()}) == [
-        "dgfusion.data.m (layer 3) -> dgfusion.engine.train (layer 7)"]
+        "dgfusion.data.m (layer 3) -> dgfusion.engine.train (layer 8)"]
 
 
 if __name__ == "__main__":

@@ -40,6 +40,8 @@ import numpy as np
 
 from dgfusion.conventions import CLASS_NAMES, NUM_CLASSES
 from dgfusion.data.config import GTSamplingConfig
+from dgfusion.data.infos import resolve_infos
+from dgfusion.data.points import load_points
 
 DATABASE_FORMAT = "dgfusion-gt-database"
 DATABASE_SCHEMA = 1
@@ -99,8 +101,6 @@ def build_gt_database(
     infos: Sequence[dict[str, Any]], data_root: str | Path, num_sweeps: int = 10, close_radius: float = 1.0, progress: bool = False
 ) -> GTDatabase:
     """The database of every labelled box of ``infos`` (label >= 0) with the points inside it."""
-    from dgfusion.data.dataset import load_points
-
     if num_sweeps < 1:
         raise ValueError(f"--num-sweeps must be >= 1, got {num_sweeps}")
     boxes, labels, counts, chunks, tokens, instances = [], [], [], [], [], []
@@ -277,8 +277,6 @@ def create_gt_database(
 ) -> Path:
     """Builds and writes the database of ``split`` (or of the info file ``infos``); returns its folder
     (default ``DATA_ROOT/dgfusion_gt_database_<split>``)."""
-    from dgfusion.engine.data import resolve_infos
-
     records = resolve_infos(data_root, infos, split, work_dir=None)
     db = build_gt_database(records, data_root, num_sweeps=num_sweeps, close_radius=close_radius, progress=progress)
     return write_gt_database(db, Path(out) if out else Path(data_root) / f"dgfusion_gt_database_{split}")
