@@ -12,7 +12,7 @@ from model_toys import make_batch, make_sample
 from dgfusion.configs import bevfusion_small, dgfusion_paper, dgfusion_small
 from dgfusion.models import build_detector
 from dgfusion.models.bevfusion import BEVFusion
-from dgfusion.models.instance.dgfusion import INSTANCE_LOSS_KEYS, DGFusion
+from dgfusion.models.dgfusion.detector import INSTANCE_LOSS_KEYS, DGFusion
 
 
 def small(**overrides) -> "DGFusion":

@@ -9,7 +9,21 @@ import pytest
 import torch
 
 from dgfusion.conventions import BevGrid
-from dgfusion.models.instance.centerpoint import (
+from dgfusion.models.dgfusion.config import DGFusionConfig
+from dgfusion.models.dgfusion.dipm import DifficultyAwarePairMatcher, SampleMatches
+from dgfusion.models.dgfusion.gcnet import GlobalContext
+from dgfusion.models.dgfusion.ifg import (
+    NUM_KEY_SAMPLES,
+    InstanceFeatureGenerator,
+    Instances,
+    instance_features,
+    key_sample_points,
+    sample_bev,
+)
+from dgfusion.models.dgfusion.igpe import IGPE, distance_weights
+from dgfusion.models.dgfusion.losses import CosineLoss, cosine_pair_loss
+from dgfusion.models.dgfusion.pgie import PGIE
+from dgfusion.models.heads.centerpoint import (
     CenterPointHead,
     Proposals,
     decode_proposals,
@@ -18,21 +32,7 @@ from dgfusion.models.instance.centerpoint import (
     local_max,
     regression_at_cells,
 )
-from dgfusion.models.instance.config import DGFusionConfig
-from dgfusion.models.instance.dipm import DifficultyAwarePairMatcher, SampleMatches
-from dgfusion.models.instance.gcnet import GlobalContext
-from dgfusion.models.instance.ifg import (
-    NUM_KEY_SAMPLES,
-    InstanceFeatureGenerator,
-    Instances,
-    instance_features,
-    key_sample_points,
-    sample_bev,
-)
-from dgfusion.models.instance.igpe import IGPE, distance_weights
-from dgfusion.models.instance.layout import conv2d
-from dgfusion.models.instance.losses import CosineLoss, cosine_pair_loss
-from dgfusion.models.instance.pgie import PGIE
+from dgfusion.models.heads.layout import conv2d
 
 GRID = BevGrid(x_min=-4.0, y_min=-3.0, x_max=4.0, y_max=3.0, cell=0.5)  # H = 12, W = 16
 H, W = GRID.height, GRID.width

@@ -10,7 +10,7 @@ from dgfusion.engine import checkpoint as ckpt_io
 from dgfusion.engine import init as init_mod
 from dgfusion.engine.init import init_from, register_state_dict_reader
 from dgfusion.models import BEVFusion, TransFusionL, build_detector
-from dgfusion.models.instance.dgfusion import DGFusion
+from dgfusion.models.dgfusion.detector import DGFusion
 
 torch.set_num_threads(1)
 

@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from dgfusion.models.instance.activity import InstanceActivity, has_instance_modules
+from dgfusion.models.dgfusion.activity import InstanceActivity, has_instance_modules
 
 
 def _matches(eip: int, c_hip: int, l_hip: int, lidar: int = 5, camera: int = 4):

@@ -11,7 +11,8 @@ import torch.nn.functional as F
 
 from dgfusion import ops
 from dgfusion.conventions import BevGrid
-from dgfusion.models.instance.centerpoint import (
+from dgfusion.models.dgfusion.config import DGFusionConfig
+from dgfusion.models.heads.centerpoint import (
     CenterPointHead,
     _class_maps,
     _task_peaks,
@@ -19,7 +20,6 @@ from dgfusion.models.instance.centerpoint import (
     _task_peaks_dense,
     dense_class_peaks,
 )
-from dgfusion.models.instance.config import DGFusionConfig
 
 
 def dense_reference(heat: torch.Tensor, kernel: int, k: int, groups: list[int]) -> tuple[torch.Tensor, ...]:

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 
 from dgfusion import ops
 from dgfusion.conventions import BevGrid
-from dgfusion.models.instance.ifg import sample_bev
+from dgfusion.models.dgfusion.ifg import sample_bev
 
 
 def grid_sample_reference(bev: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
@@ -66,7 +66,7 @@ def test_ifg_key_samples_take_the_same_values_with_and_without_autograd():
 
 @pytest.mark.parametrize("strategy", ["center", "center_midpoints", "center_vertices", "center_vertices_midpoints"])
 def test_key_points_and_cells_agree_for_numpy_and_torch(strategy):
-    from dgfusion.models.instance.ifg import key_sample_points
+    from dgfusion.models.dgfusion.ifg import key_sample_points
 
     boxes = torch.tensor([[1.0, -2.0, 0.3, 4.0, 2.0, 1.5, 0.7, 0.0, 0.0], [-3.0, 5.0, 0.0, 0.8, 0.6, 1.7, -2.9, 1.0, 1.0]], dtype=torch.float64)
     want = key_sample_points(boxes, strategy)

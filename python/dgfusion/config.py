@@ -1,7 +1,7 @@
 """Typed configs: one dataclass tree per detector, loadable from YAML.
 
 ``DetectorConfig`` gathers the stage configs; each stage's dataclass lives with
-its stage (``data.config``, ``models.config``, ``models.instance.config``,
+its stage (``data.config``, ``models.config``, ``models.dgfusion.config``,
 ``engine.config``). :func:`from_dict` is strict: an unknown key or a value of the
 wrong type is a ``ValueError`` naming the dotted key.
 """
@@ -26,7 +26,7 @@ from dgfusion.models.config import (
     HeadConfig,
     LidarEncoderConfig,
 )
-from dgfusion.models.instance.config import DGFusionConfig
+from dgfusion.models.dgfusion.config import DGFusionConfig
 
 T = TypeVar("T")
 

@@ -25,7 +25,7 @@ from dgfusion.models.config import (
     HeadConfig,
     LidarEncoderConfig,
 )
-from dgfusion.models.instance.config import DGFusionConfig
+from dgfusion.models.dgfusion.config import DGFusionConfig
 
 
 def openpcdet_lidar() -> LidarEncoderConfig:

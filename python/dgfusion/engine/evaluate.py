@@ -6,7 +6,7 @@ Runs the checkpoint over the eval split, writes the nuScenes results JSON
 ``metrics_summary.json`` / ``metrics_details.json`` beside it), and prints mAP, NDS, the
 TP errors and the per-class table. For DGFusion, ``metrics.json`` also holds
 ``instance_activity``: how often the EIP / C-HIP / L-HIP were non-empty over the eval
-samples and their mean sizes (:mod:`dgfusion.models.instance.activity`).
+samples and their mean sizes (:mod:`dgfusion.models.dgfusion.activity`).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 from dgfusion.config import DetectorConfig
-from dgfusion.models.instance.activity import InstanceActivity, has_instance_modules
+from dgfusion.models.dgfusion.activity import InstanceActivity, has_instance_modules
 from dgfusion.structures import Detections, collate
 
 
@@ -46,7 +46,7 @@ def run_inference(
     """``model`` in eval mode over ``dataset`` in order; detections (on the CPU) and metas, one per sample.
 
     ``amp_dtype`` (float16 / bfloat16): autocast on CUDA; ignored on the CPU. ``activity``
-    (an :class:`~dgfusion.models.instance.activity.InstanceActivity`) adds up the
+    (an :class:`~dgfusion.models.dgfusion.activity.InstanceActivity`) adds up the
     model's ``last_matches`` after each batch.
     """
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers, collate_fn=collate)

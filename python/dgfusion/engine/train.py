@@ -140,7 +140,7 @@ def fit(
     "losses": {name: value}, "grad_norm", "samples_per_s", "time"}`` every
     ``log_interval`` steps (means over the steps since the previous record, over all
     ranks; DGFusion's also hold ``"instances"``, the pair activity of
-    :class:`~dgfusion.models.instance.activity.InstanceActivity` over those steps),
+    :class:`~dgfusion.models.dgfusion.activity.InstanceActivity` over those steps),
     ``{"kind": "epoch", "epoch", "step", "loss", "checkpoint"}`` after each epoch and
     the ``start_records`` first. ``epoch`` is 1-based in records.
     """
@@ -346,7 +346,7 @@ def _train_step(
 
 def _step_activity(model: nn.Module, ctx: DistContext):
     """The instance-pair counts of the step just done, summed over the ranks (None: no instance modules)."""
-    from dgfusion.models.instance.activity import InstanceActivity, has_instance_modules
+    from dgfusion.models.dgfusion.activity import InstanceActivity, has_instance_modules
 
     if not has_instance_modules(model):
         return None
@@ -409,7 +409,7 @@ class _Logger:
         }
         activities = [p["activity"] for p in self.pending if p["activity"] is not None]
         if activities:
-            from dgfusion.models.instance.activity import InstanceActivity
+            from dgfusion.models.dgfusion.activity import InstanceActivity
 
             total = InstanceActivity()
             for a in activities:

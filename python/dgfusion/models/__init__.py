@@ -1,4 +1,9 @@
-"""Detectors: the LiDAR-only TransFusion-L, the BEVFusion baseline and (in ``models.instance``) DGFusion."""
+"""Detectors: the LiDAR-only TransFusion-L, the BEVFusion baseline and (in ``models.dgfusion``) DGFusion.
+
+By pipeline stage: ``lidar/`` and ``camera/`` encoders, ``fuser``, ``bev_backbone``,
+``heads/`` (TransFusion, CenterPoint and their targets, losses and peaks), the
+DGFusion modules in ``dgfusion/``; ``config`` holds the stages' configs.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +20,7 @@ def build_detector(cfg) -> nn.Module:
         return TransFusionL(cfg)
     if cfg.dgfusion is None:
         return BEVFusion(cfg)
-    from dgfusion.models.instance.dgfusion import DGFusion
+    from dgfusion.models.dgfusion.detector import DGFusion
 
     return DGFusion(cfg)
 

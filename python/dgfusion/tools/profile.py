@@ -282,7 +282,7 @@ def baseline_config(cfg):
 
 def dgfusion_config(cfg):
     """``cfg`` as DGFusion: unchanged when it has ``dgfusion``, else with the default DGFusion settings."""
-    from dgfusion.models.instance.config import DGFusionConfig
+    from dgfusion.models.dgfusion.config import DGFusionConfig
 
     out = copy.deepcopy(cfg)
     if out.dgfusion is None:

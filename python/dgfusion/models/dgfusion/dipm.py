@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 
 from dgfusion import ops
-from dgfusion.models.instance.ifg import Instances
+from dgfusion.models.dgfusion.ifg import Instances
 
 
 @dataclass

@@ -6,11 +6,11 @@ import torch
 
 from dgfusion.config import DetectorConfig
 from dgfusion.models.bevfusion import BEVFusion
-from dgfusion.models.instance.dipm import DifficultyAwarePairMatcher, SampleMatches
-from dgfusion.models.instance.igpe import IGPE
-from dgfusion.models.instance.ifg import NUM_KEY_SAMPLES, InstanceFeatureGenerator
-from dgfusion.models.instance.losses import CosineLoss
-from dgfusion.models.instance.pgie import PGIE
+from dgfusion.models.dgfusion.dipm import DifficultyAwarePairMatcher, SampleMatches
+from dgfusion.models.dgfusion.igpe import IGPE
+from dgfusion.models.dgfusion.ifg import NUM_KEY_SAMPLES, InstanceFeatureGenerator
+from dgfusion.models.dgfusion.losses import CosineLoss
+from dgfusion.models.dgfusion.pgie import PGIE
 
 # Loss terms DGFusion adds (already weighted by lambda_2..lambda_4); every other term
 # of the loss dict is the final head's L_H and gets lambda_1.

@@ -25,8 +25,8 @@ from torch import nn
 
 from dgfusion import ops
 from dgfusion.conventions import CLASS_TO_LABEL, BevGrid
-from dgfusion.models.instance.config import DGFusionConfig
-from dgfusion.models.instance.layout import conv2d
+from dgfusion.models.dgfusion.config import DGFusionConfig
+from dgfusion.models.heads.layout import conv2d
 
 REGRESSION_HEADS: tuple[tuple[str, int], ...] = (("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2))
 HEATMAP_PRIOR_BIAS = -2.19  # CenterPoint's heatmap bias init, sigmoid = 0.1

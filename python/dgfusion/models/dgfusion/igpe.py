@@ -7,9 +7,9 @@ from torch import nn
 
 from dgfusion import ops
 from dgfusion.conventions import BevGrid
-from dgfusion.models.instance.dipm import SampleMatches
-from dgfusion.models.instance.ifg import Instances
-from dgfusion.models.instance.pgie import unchanged_map
+from dgfusion.models.dgfusion.dipm import SampleMatches
+from dgfusion.models.dgfusion.ifg import Instances
+from dgfusion.models.dgfusion.pgie import unchanged_map
 
 
 def distance_weights(distances: torch.Tensor) -> torch.Tensor:

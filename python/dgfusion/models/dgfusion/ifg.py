@@ -11,9 +11,9 @@ from torch import nn
 
 from dgfusion import ops
 from dgfusion.conventions import BevGrid
-from dgfusion.models.instance.centerpoint import CenterPointHead, Proposals, decode_proposals
-from dgfusion.models.instance.config import DGFusionConfig
-from dgfusion.models.instance.gcnet import GlobalContext
+from dgfusion.models.dgfusion.config import DGFusionConfig
+from dgfusion.models.dgfusion.gcnet import GlobalContext
+from dgfusion.models.heads.centerpoint import CenterPointHead, Proposals, decode_proposals
 
 # Number of key samples per strategy (Table "sampling strategy"; concatenation order
 # centre, vertices, boundary mid-points).

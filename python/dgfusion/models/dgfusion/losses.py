@@ -2,7 +2,7 @@
 
 The total loss is ``L = l1 L_H + l2 L_L + l3 L_C + l4 L_Cos``; the proposal losses
 ``L_L``, ``L_C`` are :meth:`CenterPointHead.loss`, the weighting is done in
-:class:`dgfusion.models.instance.dgfusion.DGFusion`.
+:class:`dgfusion.models.dgfusion.detector.DGFusion`.
 """
 
 from __future__ import annotations

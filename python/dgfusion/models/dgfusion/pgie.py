@@ -8,8 +8,8 @@ import torch
 from torch import nn
 
 from dgfusion.conventions import BevGrid
-from dgfusion.models.instance.dipm import SampleMatches
-from dgfusion.models.instance.ifg import Instances, sample_bev
+from dgfusion.models.dgfusion.dipm import SampleMatches
+from dgfusion.models.dgfusion.ifg import Instances, sample_bev
 
 
 @dataclass

@@ -1,1 +1,0 @@
-"""DGFusion instance modules: IFG, DIPM, PGIE, IGPE and their losses."""
