@@ -171,7 +171,7 @@ def compare_head(part, preds, res, head, record, results):
     """Raw outputs per query. Queries are matched by (class, cell): OpenPCDet ranks the heatmap with
     ``argsort``, we with ``topk``, which order tied scores differently; the outputs of a query do not
     depend on the order (self-attention is permutation-equivariant)."""
-    from dgfusion.models.heads.transfusion import local_maxima
+    from dgfusion.models.heads.peaks import local_maxima
 
     hw = res["dense_heatmap"].shape[-2] * res["dense_heatmap"].shape[-1]
     heat = local_maxima(res["dense_heatmap"].sigmoid(), 3, (8, 9), suppress_border=True)

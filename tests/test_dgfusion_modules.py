@@ -23,16 +23,10 @@ from dgfusion.models.dgfusion.ifg import (
 from dgfusion.models.dgfusion.igpe import IGPE, distance_weights
 from dgfusion.models.dgfusion.losses import CosineLoss, cosine_pair_loss
 from dgfusion.models.dgfusion.pgie import PGIE
-from dgfusion.models.heads.centerpoint import (
-    CenterPointHead,
-    Proposals,
-    decode_proposals,
-    draw_gaussians,
-    gaussian_radius,
-    local_max,
-    regression_at_cells,
-)
+from dgfusion.models.heads.centerpoint import CenterPointHead, Proposals, decode_proposals, regression_at_cells
 from dgfusion.models.heads.layout import conv2d
+from dgfusion.models.heads.peaks import local_max
+from dgfusion.models.heads.targets import draw_gaussians, gaussian_radius
 
 GRID = BevGrid(x_min=-4.0, y_min=-3.0, x_max=4.0, y_max=3.0, cell=0.5)  # H = 12, W = 16
 H, W = GRID.height, GRID.width

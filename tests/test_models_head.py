@@ -10,8 +10,10 @@ from model_toys import random_boxes
 from dgfusion.conventions import BevGrid
 from dgfusion.models.config import HeadConfig
 from dgfusion.models.heads.assigner import focal_cost, hungarian_assign
-from dgfusion.models.heads.transfusion import TransFusionHead, decode_boxes, encode_boxes, local_maxima
-from dgfusion.models.losses import draw_gaussian, gaussian_focal_loss, gaussian_radius, sigmoid_focal_loss
+from dgfusion.models.heads.losses import gaussian_focal_loss, sigmoid_focal_loss
+from dgfusion.models.heads.peaks import local_maxima
+from dgfusion.models.heads.targets import draw_gaussian, gaussian_radius
+from dgfusion.models.heads.transfusion import TransFusionHead, decode_boxes, encode_boxes
 
 GRID = BevGrid(-12.8, -12.8, 12.8, 12.8, 0.8)  # 32 x 32
 PCR = (-12.8, -12.8, -5.0, 12.8, 12.8, 3.0)

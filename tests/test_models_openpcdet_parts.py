@@ -18,7 +18,7 @@ from dgfusion.models.camera.swin import (
     timm_to_ours,
     unfold_order,
 )
-from dgfusion.models.heads.transfusion import local_maxima
+from dgfusion.models.heads.peaks import local_maxima
 
 
 @pytest.fixture(scope="module")

@@ -12,14 +12,8 @@ import torch.nn.functional as F
 from dgfusion import ops
 from dgfusion.conventions import BevGrid
 from dgfusion.models.dgfusion.config import DGFusionConfig
-from dgfusion.models.heads.centerpoint import (
-    CenterPointHead,
-    _class_maps,
-    _task_peaks,
-    _task_peaks_cpu,
-    _task_peaks_dense,
-    dense_class_peaks,
-)
+from dgfusion.models.heads.centerpoint import CenterPointHead, _class_maps, _task_peaks, _task_peaks_cpu, _task_peaks_dense
+from dgfusion.models.heads.peaks import dense_class_peaks
 
 
 def dense_reference(heat: torch.Tensor, kernel: int, k: int, groups: list[int]) -> tuple[torch.Tensor, ...]:

@@ -27,6 +27,9 @@ from dgfusion import ops
 from dgfusion.conventions import CLASS_TO_LABEL, BevGrid
 from dgfusion.models.dgfusion.config import DGFusionConfig
 from dgfusion.models.heads.layout import conv2d
+from dgfusion.models.heads.losses import clamp_sigmoid, gaussian_focal_negative, gaussian_focal_positive
+from dgfusion.models.heads.peaks import dense_class_peaks
+from dgfusion.models.heads.targets import draw_gaussians, gaussian_radius
 
 REGRESSION_HEADS: tuple[tuple[str, int], ...] = (("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2))
 HEATMAP_PRIOR_BIAS = -2.19  # CenterPoint's heatmap bias init, sigmoid = 0.1
@@ -60,50 +63,6 @@ class TaskTargets:
     cols: torch.Tensor
     classes: torch.Tensor
     boxes: torch.Tensor
-
-
-def gaussian_radius(height: torch.Tensor, width: torch.Tensor, min_overlap: float) -> torch.Tensor:
-    """CenterPoint's (CornerNet's) radius rule for box sizes in cells; ``(M,)`` -> ``(M,)``.
-
-    The smallest of the three radii at which a shifted box keeps IoU >= ``min_overlap``,
-    with CenterPoint's exact formulas (``(b + sqrt(b^2 - 4ac)) / 2``).
-    """
-    b1 = height + width
-    c1 = width * height * (1 - min_overlap) / (1 + min_overlap)
-    r1 = (b1 + torch.sqrt(b1**2 - 4 * c1)) / 2
-    b2 = 2 * (height + width)
-    c2 = (1 - min_overlap) * width * height
-    r2 = (b2 + torch.sqrt(b2**2 - 16 * c2)) / 2
-    a3 = 4 * min_overlap
-    b3 = -2 * min_overlap * (height + width)
-    c3 = (min_overlap - 1) * width * height
-    r3 = (b3 + torch.sqrt(b3**2 - 4 * a3 * c3)) / 2
-    return torch.minimum(torch.minimum(r1, r2), r3)
-
-
-def draw_gaussians(
-    rows: torch.Tensor, cols: torch.Tensor, radius: torch.Tensor, classes: torch.Tensor, num_classes: int, height: int, width: int
-) -> torch.Tensor:
-    """Max of CenterPoint's truncated Gaussians, one per object -> ``(num_classes, H, W)``.
-
-    Object ``m`` puts ``exp(-(dr^2 + dc^2) / (2 sigma^2))``, ``sigma = (2 r + 1) / 6``,
-    on the cells within ``|dr|, |dc| <= r`` of its integer centre ``(rows[m], cols[m])``.
-    """
-    heatmap = torch.zeros((num_classes, height * width), device=rows.device)
-    if rows.numel() == 0:
-        return heatmap.reshape(num_classes, height, width)
-    r = torch.arange(height, device=rows.device).view(1, height, 1)
-    c = torch.arange(width, device=rows.device).view(1, 1, width)
-    dr = r - rows.view(-1, 1, 1)
-    dc = c - cols.view(-1, 1, 1)
-    rad = radius.view(-1, 1, 1)
-    sigma = (2 * rad + 1).float() / 6
-    gauss = torch.exp(-(dr**2 + dc**2).float() / (2 * sigma**2))
-    gauss = gauss * ((dr.abs() <= rad) & (dc.abs() <= rad))
-    index = classes.view(-1, 1).expand(-1, height * width)
-    return heatmap.scatter_reduce(0, index, gauss.reshape(-1, height * width), reduce="amax").reshape(
-        num_classes, height, width
-    )
 
 
 def _conv_bn_relu(in_channels: int, out_channels: int, kernel: int = 3) -> nn.Sequential:
@@ -310,7 +269,7 @@ class CenterPointHead(nn.Module):
         height, width = preds[0]["heatmap"].shape[-2:]
         total = preds[0]["heatmap"].new_zeros(())
         for pred, target in zip(preds, self.targets(gt_boxes, gt_labels, height, width)):
-            total = total + gaussian_focal_loss(pred["heatmap"], target)
+            total = total + heatmap_focal_loss(pred["heatmap"], target)
             regression = torch.cat([pred[name] for name, _ in REGRESSION_HEADS], dim=1)  # (B, 10, H, W)
             at_centres = regression[target.batch, :, target.rows, target.cols]  # (M, 10)
             l1 = (at_centres.float() - target.boxes).abs() * self.code_weights
@@ -430,15 +389,6 @@ def _task_peaks_dense(maps: list[torch.Tensor], head: CenterPointHead, threshold
     return scores.view(shape), slot.view(shape), pixels.gather(2, index).view(shape)
 
 
-def dense_class_peaks(heat: torch.Tensor, kernel: int, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``topk(sigmoid(heat) * (sigmoid(heat) == max_pool(sigmoid(heat))))`` per map of
-    ``heat (B, C, H, W)``: CenterPoint's decoding in torch ops (any device)."""
-    b, c, h, w = heat.shape
-    scores = heat.sigmoid()
-    scores = scores.mul_(scores == local_max(scores, kernel))
-    return scores.reshape(b, c, h * w).topk(min(k, h * w), dim=2)
-
-
 def _no_proposals(like: torch.Tensor, samples: int, heads: int) -> list[list[Proposals]]:
     none = Proposals(like.new_zeros((0, 9), dtype=torch.float32), like.new_zeros(0, dtype=torch.float32), like.new_zeros(0, dtype=torch.int64))
     return [[none] * samples for _ in range(heads)]
@@ -506,26 +456,6 @@ def _valid_conv3x3(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | N
     return y if bias is None else y + bias.view(1, -1, 1, 1)
 
 
-def local_max(heat: torch.Tensor, kernel: int) -> torch.Tensor:
-    """``F.max_pool2d(heat, kernel, stride=1, padding=kernel // 2)`` of ``heat (B, C, H, W)``.
-
-    As two separable passes of elementwise maxima of shifted views (exactly the same
-    values); on the CPU this is ~15x faster than max_pool2d's kernel.
-    """
-    r = kernel // 2
-    if r == 0:
-        return heat
-    h, w = heat.shape[-2:]
-    padded = F.pad(heat, (r, r, r, r), value=float("-inf"))
-    rows = torch.maximum(padded[..., 0:h, :], padded[..., 1 : 1 + h, :])
-    for i in range(2, kernel):
-        torch.maximum(rows, padded[..., i : i + h, :], out=rows)
-    out = torch.maximum(rows[..., 0:w], rows[..., 1 : 1 + w])
-    for j in range(2, kernel):
-        torch.maximum(out, rows[..., j : j + w], out=out)
-    return out
-
-
 def _gather_regression(preds: list[dict[str, torch.Tensor]], cells: torch.Tensor) -> torch.Tensor:
     """The dense regression maps of each task ``t`` at its flat cells ``cells[:, t] (B, K)`` -> ``(B, T, K, 10)``."""
     out = []
@@ -553,17 +483,16 @@ def _split_samples(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tens
     return [Proposals(*sample) for sample in zip(*parts)]
 
 
-def gaussian_focal_loss(logits: torch.Tensor, target: TaskTargets) -> torch.Tensor:
+def heatmap_focal_loss(logits: torch.Tensor, target: TaskTargets) -> torch.Tensor:
     """CenterPoint's FastFocalLoss (alpha 2, beta 4), normalised by the number of objects.
 
-    ``logits (B, n_cls, H, W)``; positives at each object's centre cell and class.
+    ``logits (B, n_cls, H, W)``; positives at each object's centre cell and class
+    (once per object: two objects in one cell count twice, as in CenterPoint).
     """
-    pred = logits.float().sigmoid().clamp(1e-4, 1 - 1e-4)
-    negative = (torch.log(1 - pred) * pred**2 * (1 - target.heatmap) ** 4).sum()
+    pred = clamp_sigmoid(logits.float())
+    negative = gaussian_focal_negative(pred, target.heatmap).sum()
     num_pos = target.batch.shape[0]
     if num_pos == 0:
-        return -negative
-    pos_pred = pred[target.batch, target.classes, target.rows, target.cols]
-    positive = (torch.log(pos_pred) * (1 - pos_pred) ** 2).sum()
-    return -(positive + negative) / num_pos
-
+        return negative
+    positive = gaussian_focal_positive(pred[target.batch, target.classes, target.rows, target.cols]).sum()
+    return (positive + negative) / num_pos

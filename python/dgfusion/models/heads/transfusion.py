@@ -22,7 +22,9 @@ from torch import nn
 from dgfusion.conventions import NUM_CLASSES, BevGrid
 from dgfusion.models.config import HeadConfig
 from dgfusion.models.heads.assigner import hungarian_assign
-from dgfusion.models.losses import clamp_sigmoid, draw_gaussian, gaussian_focal_loss, gaussian_radius, sigmoid_focal_loss
+from dgfusion.models.heads.losses import clamp_sigmoid, gaussian_focal_loss, sigmoid_focal_loss
+from dgfusion.models.heads.peaks import local_maxima
+from dgfusion.models.heads.targets import draw_gaussians, gaussian_radius
 from dgfusion.structures import Detections
 
 # Prediction branches and their widths; their concatenation (without heatmap) is the box code.
@@ -103,28 +105,6 @@ def _branch(cin: int, hidden: int, cout: int, bias: float | None = None) -> nn.S
     return nn.Sequential(nn.Conv1d(cin, hidden, 1, bias=False), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True), out)
 
 
-def local_maxima(heat: torch.Tensor, kernel: int, exempt_labels: tuple[int, ...], suppress_border: bool = False) -> torch.Tensor:
-    """Zeroes every non-maximum of ``heat (B, K, H, W)`` within a ``kernel`` window (max-pool NMS).
-
-    Classes in ``exempt_labels`` (small objects: pedestrian, traffic cone) keep every cell, as TransFusion.
-    With ``suppress_border`` the cells within ``kernel // 2`` of the border are zeroed as well
-    (OpenPCDet and BEVFusion pool without padding and compare the border with 0).
-    """
-    if kernel <= 1:
-        return heat
-    pooled = F.max_pool2d(heat, kernel, stride=1, padding=kernel // 2)
-    keep = heat == pooled
-    if suppress_border:
-        pad = kernel // 2
-        inner = torch.zeros_like(keep)
-        inner[..., pad : heat.shape[-2] - pad, pad : heat.shape[-1] - pad] = True
-        keep &= inner
-    for label in exempt_labels:
-        if label < heat.shape[1]:
-            keep[:, label] = True
-    return heat * keep
-
-
 class TransFusionHead(nn.Module):
     """BEV map ``(B, C_in, H, W)`` on ``grid`` -> query predictions; :meth:`loss` and :meth:`decode` consume them."""
 
@@ -183,17 +163,17 @@ class TransFusionHead(nn.Module):
         }
 
     def heatmap_targets(self, gt_boxes: torch.Tensor, gt_labels: torch.Tensor) -> torch.Tensor:
-        """Gaussian class heatmap ``(K, H, W)`` with value 1 at the cell holding each GT centre (CenterPoint radius)."""
+        """Gaussian class heatmap ``(K, H, W)`` with value 1 at the cell holding each GT centre (CenterPoint radius).
+
+        Boxes with a non-positive (or NaN) size or a centre outside the map get no Gaussian;
+        the radius is computed in float64 from the sizes in cells.
+        """
         grid = self.grid
-        heatmap = gt_boxes.new_zeros(self.num_classes, grid.height, grid.width)
-        cells = grid.to_cell(gt_boxes[:, :2]).floor().long().tolist()
-        for (row, col), box, label in zip(cells, gt_boxes.tolist(), gt_labels.tolist()):
-            width, length = box[3] / grid.cell, box[4] / grid.cell
-            if width <= 0 or length <= 0 or not (0 <= row < grid.height and 0 <= col < grid.width):
-                continue
-            radius = max(self.cfg.min_radius, int(gaussian_radius(length, width, self.cfg.gaussian_overlap)))
-            draw_gaussian(heatmap[label], row, col, radius)
-        return heatmap
+        rows, cols = grid.to_cell(gt_boxes[:, :2]).floor().long().unbind(1)
+        sizes = gt_boxes[:, 3:5].double() / grid.cell  # (dx, dy) in cells
+        keep = (sizes > 0).all(dim=1) & (rows >= 0) & (rows < grid.height) & (cols >= 0) & (cols < grid.width)
+        radius = gaussian_radius(sizes[keep, 1], sizes[keep, 0], self.cfg.gaussian_overlap).long().clamp_min(self.cfg.min_radius)
+        return draw_gaussians(rows[keep], cols[keep], radius, gt_labels[keep], self.num_classes, grid.height, grid.width).to(gt_boxes.dtype)
 
     def loss(self, preds: dict[str, torch.Tensor], gt_boxes: list[torch.Tensor], gt_labels: list[torch.Tensor]) -> dict[str, torch.Tensor]:
         """Weighted ``loss_cls`` (focal), ``loss_bbox`` (L1 on codes), ``loss_heatmap`` (Gaussian focal).
