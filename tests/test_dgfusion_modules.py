@@ -9,19 +9,10 @@ import pytest
 import torch
 
 from dgfusion.conventions import BevGrid
-from dgfusion.models.instance.centerpoint import (
-    CenterPointHead,
-    Proposals,
-    decode_proposals,
-    draw_gaussians,
-    gaussian_radius,
-    local_max,
-    regression_at_cells,
-)
-from dgfusion.models.instance.config import DGFusionConfig
-from dgfusion.models.instance.dipm import DifficultyAwarePairMatcher, SampleMatches
-from dgfusion.models.instance.gcnet import GlobalContext
-from dgfusion.models.instance.ifg import (
+from dgfusion.models.dgfusion.config import DGFusionConfig
+from dgfusion.models.dgfusion.dipm import DifficultyAwarePairMatcher, SampleMatches
+from dgfusion.models.dgfusion.gcnet import GlobalContext
+from dgfusion.models.dgfusion.ifg import (
     NUM_KEY_SAMPLES,
     InstanceFeatureGenerator,
     Instances,
@@ -29,10 +20,13 @@ from dgfusion.models.instance.ifg import (
     key_sample_points,
     sample_bev,
 )
-from dgfusion.models.instance.igpe import IGPE, distance_weights
-from dgfusion.models.instance.layout import conv2d
-from dgfusion.models.instance.losses import CosineLoss, cosine_pair_loss
-from dgfusion.models.instance.pgie import PGIE
+from dgfusion.models.dgfusion.igpe import IGPE, distance_weights
+from dgfusion.models.dgfusion.losses import CosineLoss, cosine_pair_loss
+from dgfusion.models.dgfusion.pgie import PGIE
+from dgfusion.models.heads.centerpoint import CenterPointHead, Proposals, decode_proposals, regression_at_cells
+from dgfusion.models.heads.layout import conv2d
+from dgfusion.models.heads.peaks import local_max
+from dgfusion.models.heads.targets import draw_gaussians, gaussian_radius
 
 GRID = BevGrid(x_min=-4.0, y_min=-3.0, x_max=4.0, y_max=3.0, cell=0.5)  # H = 12, W = 16
 H, W = GRID.height, GRID.width

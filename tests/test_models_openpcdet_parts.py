@@ -18,7 +18,7 @@ from dgfusion.models.camera.swin import (
     unfold_order,
 )
 from dgfusion.models.config import OWN_BACKBONES
-from dgfusion.models.heads.transfusion import local_maxima
+from dgfusion.models.heads.peaks import local_maxima
 
 
 @pytest.fixture(scope="module")

@@ -40,7 +40,7 @@ from dgfusion.models.config import (
     LidarEncoderConfig,
     ModelConfig,
 )
-from dgfusion.models.instance.config import DGFusionConfig
+from dgfusion.models.dgfusion.config import DGFusionConfig
 
 __all__ = [
     "NAMED_CONFIGS",

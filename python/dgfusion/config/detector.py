@@ -1,7 +1,7 @@
 """The detector config: one dataclass tree per detector, gathering the stage configs.
 
 Each stage's dataclass lives with its stage (``data.config``, ``models.config``,
-``models.instance.config``, ``engine.config``); this module sits above them all, and
+``models.dgfusion.config``, ``engine.config``); this module sits above them all, and
 the engine and tools import it. The models take :attr:`DetectorConfig.model`, the
 :class:`~dgfusion.models.config.ModelConfig` view of the parts they are built from.
 """
@@ -21,7 +21,7 @@ from dgfusion.models.config import (
     ModelConfig,
     check_model_config,
 )
-from dgfusion.models.instance.config import DGFusionConfig
+from dgfusion.models.dgfusion.config import DGFusionConfig
 
 
 @dataclass

@@ -19,7 +19,7 @@ from typing import Any, Literal
 
 from dgfusion.checks import fields_at_least
 from dgfusion.conventions import BevGrid
-from dgfusion.models.instance.config import DGFusionConfig
+from dgfusion.models.dgfusion.config import DGFusionConfig
 
 
 @dataclass(frozen=True)

@@ -1,1 +1,2 @@
-"""DGFusion instance modules: IFG, DIPM, PGIE, IGPE and their losses."""
+"""Old path of :mod:`dgfusion.models.dgfusion` (and of :mod:`dgfusion.models.heads.centerpoint`,
+:mod:`dgfusion.models.heads.layout`): one re-export module per old submodule."""
