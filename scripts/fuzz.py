@@ -369,7 +369,7 @@ def build(spec: dict, backend: str):
 
 def call(spec: dict, backend: str):
     """Runs a case on one backend and returns the op's result (raising what the op raises)."""
-    if spec["op"] == "_crash_probe":  # the harness's own check (tests/test_ops_fuzz.py)
+    if spec["op"] == "_crash_probe":  # the harness's own check (tests/ops/test_fuzz.py)
         os.abort()
     from dgfusion import ops
 

@@ -9,7 +9,7 @@ entry whose arguments differ from the function's, stops the generator.
     python scripts/gen_core_stub.py          # rewrite the stub
     python scripts/gen_core_stub.py --check  # exit 1 (with a diff) when it is out of date
 
-tests/test_core_stub.py runs the check.
+tests/ops/test_core_stub.py runs the check.
 """
 
 from __future__ import annotations

@@ -13,7 +13,9 @@ import torch
 
 from dgfusion.conventions import BevGrid
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "learn_check.py"
+from conftest import REPO_ROOT
+
+_PATH = REPO_ROOT / "benchmarks" / "learn_check.py"
 
 
 @pytest.fixture(scope="module")

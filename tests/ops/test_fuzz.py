@@ -19,7 +19,9 @@ import pytest
 
 from dgfusion import ops
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "fuzz.py"
+from conftest import REPO_ROOT
+
+SCRIPT = REPO_ROOT / "scripts" / "fuzz.py"
 
 
 @pytest.fixture(scope="module")

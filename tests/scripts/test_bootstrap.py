@@ -10,7 +10,9 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from conftest import REPO_ROOT
+
+REPO = REPO_ROOT
 BOOTSTRAP = REPO / "scripts" / "bootstrap.sh"
 
 
