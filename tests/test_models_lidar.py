@@ -1,6 +1,9 @@
-"""LiDAR encoders: pillar decorations and scatter, encoder shapes, the spconv VoxelNet."""
+"""LiDAR encoders: the table of encoder names, pillar decorations and scatter, encoder shapes, the spconv VoxelNet."""
 
 from __future__ import annotations
+
+import dataclasses
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -8,9 +11,20 @@ from model_toys import make_batch, voxelize_reference
 
 from dgfusion.configs import bevfusion_small
 from dgfusion.models.config import LidarEncoderConfig
-from dgfusion.models.lidar import build_lidar_encoder
+from dgfusion.models.lidar import LIDAR_ENCODERS, build_lidar_encoder
 from dgfusion.models.lidar.pillars import decorate_pillar_points, scatter_to_bev
 from dgfusion.models.lidar.voxelnet import compressed_height
+
+
+def test_encoders_by_name_from_one_table():
+    assert list(LIDAR_ENCODERS) == ["voxelnet", "voxelres", "pillars"]
+    pcr, vs = (-8.0, -8.0, -2.0, 8.0, 8.0, 2.0), (0.5, 0.5, 4.0)
+    enc = build_lidar_encoder(LidarEncoderConfig(type="pillars", out_channels=16, pfn_channels=8), pcr, vs)
+    assert type(enc) is LIDAR_ENCODERS["pillars"][1]
+    with pytest.raises(ValueError, match=r"lidar\.type: unknown encoder 'voxels' \(known: voxelnet, voxelres, pillars\)"):
+        build_lidar_encoder(dataclasses.replace(LidarEncoderConfig(), type="voxels"), pcr, vs)
+    with pytest.raises(TypeError, match="lidar.type 'pillars' takes a LidarEncoderConfig, got SimpleNamespace"):
+        build_lidar_encoder(SimpleNamespace(type="pillars"), pcr, vs)
 
 
 def test_pillar_decorations_hand_computed():

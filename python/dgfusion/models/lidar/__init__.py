@@ -1,24 +1,32 @@
-"""LiDAR encoders: ``Batch`` voxels -> ``F_L (B, C_L, H, W)`` on the model's BEV grid."""
+"""LiDAR encoders: ``Batch`` voxels -> ``F_L (B, C, H, W)`` on the model's BEV grid."""
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 from torch import nn
 
 from dgfusion.models.config import LidarEncoderConfig
+from dgfusion.models.lidar.pillars import PointPillarsEncoder
+from dgfusion.models.lidar.voxelnet import VoxelNetEncoder
+from dgfusion.models.lidar.voxelres import VoxelResBackbone8x
+
+# ``lidar.type`` -> (the config type its builder takes, builder(cfg, point_cloud_range, voxel_size)).
+LIDAR_ENCODERS: dict[str, tuple[type, Callable[..., nn.Module]]] = {
+    "voxelnet": (LidarEncoderConfig, VoxelNetEncoder),
+    "voxelres": (LidarEncoderConfig, VoxelResBackbone8x),
+    "pillars": (LidarEncoderConfig, PointPillarsEncoder),
+}
 
 
 def build_lidar_encoder(cfg: LidarEncoderConfig, point_cloud_range, voxel_size) -> nn.Module:
-    """The encoder named by ``cfg.type``; both expose ``forward(voxels, coords, num_points, batch_size)``."""
-    if cfg.type == "pillars":
-        from dgfusion.models.lidar.pillars import PointPillarsEncoder
+    """The encoder named by ``cfg.type``; all expose ``forward(voxels, coords, num_points, batch_size)``."""
+    if cfg.type not in LIDAR_ENCODERS:
+        raise ValueError(f"lidar.type: unknown encoder {cfg.type!r} (known: {', '.join(LIDAR_ENCODERS)})")
+    config_type, build = LIDAR_ENCODERS[cfg.type]
+    if not isinstance(cfg, config_type):
+        raise TypeError(f"lidar.type {cfg.type!r} takes a {config_type.__name__}, got {type(cfg).__name__}")
+    return build(cfg, point_cloud_range, voxel_size)
 
-        return PointPillarsEncoder(cfg, point_cloud_range, voxel_size)
-    if cfg.type == "voxelnet":
-        from dgfusion.models.lidar.voxelnet import VoxelNetEncoder
 
-        return VoxelNetEncoder(cfg, point_cloud_range, voxel_size)
-    if cfg.type == "voxelres":
-        from dgfusion.models.lidar.voxelres import VoxelResBackbone8x
-
-        return VoxelResBackbone8x(cfg, point_cloud_range, voxel_size)
-    raise ValueError(f"lidar.type: unknown encoder {cfg.type!r} (known: voxelnet, voxelres, pillars)")
+__all__ = ["LIDAR_ENCODERS", "build_lidar_encoder"]
