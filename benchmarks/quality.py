@@ -45,8 +45,9 @@ import yaml
 # benchmarks/quality_dev.md.
 SETTINGS_NOTE = (
     "Settings chosen on the development set (its own generator seed, seed 0 of each candidate), never on the "
-    "evaluation set; the rule, fixed before the runs: the highest DGFusion dev mAP, and among candidates within "
-    "0.5 mAP of it the one whose instance modules are most active. Stage lengths fit 60 minutes on 2 CPU cores; "
+    "evaluation set; the rule (written down after three of the four candidates had run): the highest DGFusion "
+    "dev mAP, and among candidates within 0.5 mAP of it the one whose instance modules are most active. Stage "
+    "lengths are sized for 60 minutes on 2 quiet CPU cores; "
     "learning rates are the demo's short-schedule ones. Stage 2 of both models uses the camera depth hints of "
     "DepthLSS (as the paper-scale configs do): without them the camera proposals of the small config lie within "
     "5 m of the ego vehicle (the LSS depth is not learnt in 450 steps), so no camera proposal overlaps a LiDAR "
