@@ -145,13 +145,16 @@ def test_inconsistent_configs_name_the_keys(override, keys):
         BEVFusion(cfg.model)
 
 
-def test_detectors_take_the_model_parts_and_build_detector_the_whole_config_too():
+def test_detectors_take_the_model_parts_and_the_whole_config_too():
     cfg = tiny_config()
     torch.manual_seed(0)
     from_parts = build_detector(cfg.model)
     torch.manual_seed(0)
     from_whole = build_detector(cfg)
-    assert from_parts.cfg == from_whole.cfg == cfg.model
-    assert all(torch.equal(a, b) for a, b in zip(from_parts.state_dict().values(), from_whole.state_dict().values()))
+    torch.manual_seed(0)
+    direct = BEVFusion(cfg)  # as before the detectors took only their parts
+    assert from_parts.cfg == from_whole.cfg == direct.cfg == cfg.model
+    for other in (from_whole, direct):
+        assert all(torch.equal(a, b) for a, b in zip(from_parts.state_dict().values(), other.state_dict().values()))
     with pytest.raises(TypeError, match="ModelConfig"):
-        BEVFusion(cfg)
+        BEVFusion(cfg.data)

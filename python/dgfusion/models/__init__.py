@@ -10,7 +10,7 @@ from __future__ import annotations
 from torch import nn
 
 from dgfusion.models.bevfusion import BEVFusion
-from dgfusion.models.config import ModelConfig
+from dgfusion.models.config import ModelConfig, as_model_config
 from dgfusion.models.transfusion_l import TransFusionL
 
 
@@ -20,8 +20,7 @@ def build_detector(cfg: ModelConfig) -> nn.Module:
 
     A ``DetectorConfig`` is taken too, as before the model took only its parts: its ``model``.
     """
-    if not isinstance(cfg, ModelConfig):
-        cfg = cfg.model
+    cfg = as_model_config(cfg)
     if cfg.camera is None:
         return TransFusionL(cfg)
     if cfg.dgfusion is None:

@@ -24,7 +24,7 @@ from torch import nn
 from dgfusion.conventions import BevGrid
 from dgfusion.models.bev_backbone import BevBackbone
 from dgfusion.models.camera import CameraEncoder
-from dgfusion.models.config import ModelConfig, check_model_config, lidar_bev_grid
+from dgfusion.models.config import ModelConfig, as_model_config, check_model_config, lidar_bev_grid
 from dgfusion.models.fuser import ConvFuser
 from dgfusion.models.heads import TransFusionHead
 from dgfusion.models.lidar import build_lidar_encoder
@@ -36,6 +36,7 @@ class BEVFusion(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
+        cfg = as_model_config(cfg)
         check_model_config(cfg)
         # A copy: the model must not change when the caller edits cfg for the next ablation.
         self.cfg = cfg = copy.deepcopy(cfg)

@@ -244,6 +244,15 @@ def camera_bev_grid(camera: CameraEncoderConfig) -> BevGrid:
     )
 
 
+def as_model_config(cfg) -> ModelConfig:
+    """``cfg`` itself, or the ``model`` of a whole detector config (what the detectors took before
+    they took only their parts); anything else is a ``TypeError``."""
+    model = cfg if isinstance(cfg, ModelConfig) else getattr(cfg, "model", None)
+    if not isinstance(model, ModelConfig):
+        raise TypeError(f"expected a ModelConfig (a DetectorConfig's .model), got {type(cfg).__name__}")
+    return model
+
+
 def check_model_config(cfg: ModelConfig) -> None:
     """Raises ``ValueError`` naming the keys of a semantically inconsistent detector (the
     detector config's keys), ``TypeError`` when ``cfg`` is not a :class:`ModelConfig`."""

@@ -19,7 +19,7 @@ from torch import nn
 
 from dgfusion.conventions import BevGrid
 from dgfusion.models.bev_backbone import BevBackbone
-from dgfusion.models.config import ModelConfig, check_model_config, lidar_bev_grid
+from dgfusion.models.config import ModelConfig, as_model_config, check_model_config, lidar_bev_grid
 from dgfusion.models.heads import TransFusionHead
 from dgfusion.models.lidar import build_lidar_encoder
 from dgfusion.structures import Batch, Detections
@@ -31,6 +31,7 @@ class TransFusionL(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
+        cfg = as_model_config(cfg)
         if cfg.camera is not None:
             raise ValueError("TransFusionL: cfg.camera is set (that config describes a camera + LiDAR detector)")
         check_model_config(cfg)

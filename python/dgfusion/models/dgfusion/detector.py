@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from dgfusion.models.bevfusion import BEVFusion
-from dgfusion.models.config import ModelConfig
+from dgfusion.models.config import ModelConfig, as_model_config
 from dgfusion.models.dgfusion.dipm import DifficultyAwarePairMatcher, SampleMatches
 from dgfusion.models.dgfusion.igpe import IGPE
 from dgfusion.models.dgfusion.ifg import NUM_KEY_SAMPLES, InstanceFeatureGenerator
@@ -34,6 +34,7 @@ class DGFusion(BEVFusion):
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
+        cfg = as_model_config(cfg)
         if cfg.dgfusion is None:
             raise ValueError("DGFusion: cfg.dgfusion is None (that config describes a BEVFusion detector)")
         super().__init__(cfg)
