@@ -15,7 +15,11 @@
 4. Evaluation on ``--on`` (``eval`` by default; ``dev`` is where settings are chosen):
    mAP/NDS with the hard-instance breakdown (distance, visibility, size, LiDAR-hard,
    camera-hard, easy), recall at 3D IoU 0.3/0.5/0.7, and the instance-module activity
-   (how often EIP / C-HIP / L-HIP are non-empty, and their mean sizes).
+   (how often EIP / C-HIP / L-HIP are non-empty, and their mean sizes). Its rows
+   ``activity: pgie_* / igpe_*`` say how much each module changed its map (``_change``:
+   relative Frobenius norm of the change, ``_cells``: fraction of BEV cells touched,
+   ``_near_gt_share``: share of the change within 2 m of a GT centre, to compare with
+   ``near_gt_cells``, the fraction of cells that are), in % and averaged over the eval samples.
 5. ``OUT/report.md`` (mean and spread over seeds for every row, the per-seed numbers,
    the settings and why), ``OUT/quality.json`` and ``OUT/map_by_subset.png``.
 
@@ -320,7 +324,7 @@ def to_markdown(result: dict, plot: Path | None) -> str:
         f"steps (lr {s['stage2_lr']:g}) from it; gamma {s['gamma']:g}, eta {s['eta']:g}.",
         f"Data: {result['data']}.", "",
         result["settings_note"], "",
-        "Mean ± standard deviation over seeds (mAP and recall in %; activity: per sample).", "",
+        "Mean ± standard deviation over seeds (mAP and recall in %; activity: per sample, its map-change rows in %).", "",
         "| row | " + " | ".join(names) + " |", "|---|" + "---|" * len(names),
     ]
     for row in rows:
@@ -340,9 +344,18 @@ def to_markdown(result: dict, plot: Path | None) -> str:
 def _cell(stats: dict | None, row: str) -> str:
     if stats is None or stats["mean"] is None or not math.isfinite(stats["mean"]):
         return "-"
+    if _is_map_change(row):  # fractions well below 1%: two decimals of a percent
+        return f"{100 * stats['mean']:.2f}% ± {100 * stats['std']:.2f}%"
     scale = 1.0 if row.startswith("activity") else 100.0
     return f"{scale * stats['mean']:.1f} ± {scale * stats['std']:.1f}" if scale == 100.0 else \
         f"{stats['mean']:.2f} ± {stats['std']:.2f}"
+
+
+def _is_map_change(row: str) -> bool:
+    """An ``activity:`` row of how much PGIE / IGPE changed the maps (a fraction)."""
+    from dgfusion.models.dgfusion.activity import ENHANCEMENT_KEYS
+
+    return row.startswith("activity: ") and row.removeprefix("activity: ") in ENHANCEMENT_KEYS
 
 
 def _pct(value) -> str:

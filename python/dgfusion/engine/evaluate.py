@@ -6,7 +6,8 @@ Runs the checkpoint over the eval split, writes the nuScenes results JSON
 ``metrics_summary.json`` / ``metrics_details.json`` beside it), and prints mAP, NDS, the
 TP errors and the per-class table. For DGFusion, ``metrics.json`` also holds
 ``instance_activity``: how often the EIP / C-HIP / L-HIP were non-empty over the eval
-samples and their mean sizes (:mod:`dgfusion.models.dgfusion.activity`).
+samples, their mean sizes, and how much PGIE and IGPE changed the maps (overall and near
+the GT centres; :mod:`dgfusion.models.dgfusion.activity`).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def run_inference(
 
     ``amp_dtype`` (float16 / bfloat16): autocast on CUDA; ignored on the CPU. ``activity``
     (an :class:`~dgfusion.models.dgfusion.activity.InstanceActivity`) adds up the
-    model's ``last_matches`` after each batch.
+    model's ``last_matches`` and ``last_enhancement`` after each batch.
     """
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers, collate_fn=collate)
     model.to(device).eval()
@@ -68,6 +69,7 @@ def run_inference(
             detections += [Detections(d.boxes.float().cpu(), d.scores.float().cpu(), d.labels.cpu()) for d in out]
             if activity is not None:
                 activity.update(getattr(model, "last_matches", None))
+                activity.update_enhancement(getattr(model, "last_enhancement", None))
             metas += batch.metas
             if bar is not None:
                 bar.update(batch.batch_size)

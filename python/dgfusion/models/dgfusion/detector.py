@@ -6,6 +6,7 @@ import torch
 
 from dgfusion.models.bevfusion import BEVFusion
 from dgfusion.models.config import ModelConfig, as_model_config
+from dgfusion.models.dgfusion.activity import SampleEnhancement, measure_enhancement
 from dgfusion.models.dgfusion.dipm import DifficultyAwarePairMatcher, SampleMatches
 from dgfusion.models.dgfusion.igpe import IGPE
 from dgfusion.models.dgfusion.ifg import NUM_KEY_SAMPLES, InstanceFeatureGenerator
@@ -31,6 +32,9 @@ class DGFusion(BEVFusion):
 
     ``last_matches``: the :class:`SampleMatches` of each sample of the last forward
     (EIP / C-HIP / L-HIP indices with the instances' centres, labels and scores).
+    ``last_enhancement``: in eval mode, the :class:`SampleEnhancement` of each sample of the
+    last forward (how much PGIE changed the camera map it received and IGPE changed ``F_L``,
+    overall and near the GT centres); empty after a training forward.
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
@@ -40,6 +44,7 @@ class DGFusion(BEVFusion):
         super().__init__(cfg)
         self.dg = self.cfg.dgfusion  # the model's own copy
         self.last_matches: list[SampleMatches] = []
+        self.last_enhancement: list[SampleEnhancement] = []
         if not self.dg.use_instance_match:
             return
         lidar_channels, camera_channels = cfg.lidar.out_channels, cfg.camera.out_channels
@@ -60,12 +65,13 @@ class DGFusion(BEVFusion):
         ifg = self.ifg(lidar_bev, camera_bev)
         matches = [self.dipm(li, ci) for li, ci in zip(ifg.lidar, ifg.camera)]
         self.last_matches = matches
+        self.last_enhancement = []
         losses: dict[str, torch.Tensor] = {}
         if self.training:
             losses["loss_lidar_proposals"] = l2 * self.ifg.lidar_head.loss(ifg.lidar_preds, batch.gt_boxes, batch.gt_labels)
             losses["loss_camera_proposals"] = l3 * self.ifg.camera_head.loss(ifg.camera_preds, batch.gt_boxes, batch.gt_labels)
         camera_out = ifg.camera_context if self.dg.fuse_context_map else camera_bev
-        lidar_out = lidar_bev
+        camera_in, lidar_out = camera_out, lidar_bev
         if self.dg.use_pgie:
             pgie = self.pgie(camera_out, ifg.lidar, ifg.camera, matches)
             camera_out = pgie.camera_bev
@@ -73,6 +79,16 @@ class DGFusion(BEVFusion):
                 losses["loss_cos"] = l4 * self.cos_loss(pgie.eip_lidar, pgie.eip_camera)
         if self.dg.use_igpe:
             lidar_out = self.igpe(lidar_bev, ifg.lidar, ifg.camera, matches)
+        if not self.training:
+            # Pairs can form and still leave the maps almost as they were: evaluate reports how much.
+            gt_boxes = getattr(batch, "gt_boxes", None)
+            self.last_enhancement = measure_enhancement(
+                lidar_bev.shape[0],
+                self.bev_grid,
+                pgie=(camera_in, camera_out) if self.dg.use_pgie else None,
+                igpe=(lidar_bev, lidar_out) if self.dg.use_igpe else None,
+                gt_centres=None if gt_boxes is None else [b[:, :2] for b in gt_boxes],
+            )
         return lidar_out, camera_out, losses
 
     def forward(self, batch):
