@@ -39,6 +39,16 @@ digest = [float(v.sum()), c.tolist()[:50], n.tolist()[:50], d.tolist()[:300], m.
 print(json.dumps({"path": ops.simd_path(), "kernels": ops.simd_kernels(), "digest": digest}))
 """
 
+# Kernels whose widest build is narrower than AVX-512 (the cell keys measured slower there).
+CAPPED = {"voxel.cell_keys": "avx2"}
+ORDER = ["generic", "avx2", "avx512"]
+
+
+def expected_path(kernel: str, path: str) -> str:
+    """The path ``kernel`` runs when ``path`` is asked for."""
+    cap = CAPPED.get(kernel, "avx512")
+    return min(path, cap, key=ORDER.index)
+
 
 def run_probe(simd: str | None) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k != "DGFUSION_SIMD"}
@@ -54,7 +64,8 @@ def test_paths_are_reported_from_the_core():
     ops.voxelize(np.zeros((4, 4), np.float32), (1, 1, 1), (0, 0, 0, 2, 2, 2), 2, 4)
     kernels = ops.simd_kernels()
     assert {"voxel.cell_keys", "voxel.assign", "matching.similarity", "peaks.window_max"} <= set(kernels)
-    assert kernels["voxel.cell_keys"] == kernels["voxel.assign"] == ops.simd_path()
+    assert kernels["voxel.assign"] == ops.simd_path()
+    assert kernels["voxel.cell_keys"] == expected_path("voxel.cell_keys", ops.simd_path())
 
 
 def test_every_path_gives_the_results_of_the_generic_one():
@@ -64,8 +75,10 @@ def test_every_path_gives_the_results_of_the_generic_one():
         assert proc.returncode == 0, proc.stderr
         runs[path] = json.loads(proc.stdout)
         assert runs[path]["path"] == path
-        # Every kernel of the probe ran, on the path asked for.
-        assert set(runs[path]["kernels"].values()) == {path}
+        # Every kernel of the probe ran, on the path asked for (or its cap).
+        kernels = runs[path]["kernels"]
+        assert all(p is not None for p in kernels.values()), kernels
+        assert kernels == {k: expected_path(k, path) for k in kernels}
     generic = runs["generic"]["digest"]
     assert len(generic[4]) > 0 and len(generic[5]) > 0, "the probe must produce easy and hard pairs"
     for path, run in runs.items():

@@ -188,14 +188,24 @@ pub trait Kernel {
     type Output;
     /// Where the kernel is dispatched, for [`taken`].
     const SITE: Site;
+    /// The widest path worth compiling the kernel for: a wider one asked for runs this
+    /// one (and [`taken`] says so).
+    const MAX_PATH: Path = Path::Avx512;
     fn run<S: Isa>(self, isa: S) -> Self::Output;
 }
 
-/// Runs `kernel` compiled for `path` (for [`Path::Generic`] when the CPU lacks `path`,
-/// which [`path`] and [`available`] never give).
+/// Runs `kernel` compiled for `path`, or for its [`Kernel::MAX_PATH`] when that is
+/// narrower (for [`Path::Generic`] when the CPU lacks `path`, which [`path`] and
+/// [`available`] never give).
 #[inline]
 pub fn dispatch<K: Kernel>(path: Path, kernel: K) -> K::Output {
-    let path = if path.is_available() { path } else { Path::Generic };
+    let path = if !path.is_available() {
+        Path::Generic
+    } else if path as u8 > K::MAX_PATH as u8 {
+        K::MAX_PATH
+    } else {
+        path
+    };
     TAKEN[K::SITE as usize].store(path as u8 + 1, Ordering::Relaxed);
     match path {
         #[cfg(target_arch = "x86_64")]
@@ -306,6 +316,21 @@ mod tests {
             assert_eq!(ran, p);
             assert_eq!(v, if p.fuses_multiply_add() { e * e } else { 0.0 }, "{p}");
             assert!(taken().iter().any(|&(site, last)| site == Site::MatchingSimilarity && last.is_some()));
+        }
+        // A kernel capped at AVX2 runs its AVX2 build when AVX-512 is asked for.
+        struct Capped;
+        impl Kernel for Capped {
+            type Output = Path;
+            const SITE: Site = Site::PeaksWindowMax;
+            const MAX_PATH: Path = Path::Avx2;
+            #[inline(always)]
+            fn run<S: Isa>(self, _: S) -> Path {
+                S::PATH
+            }
+        }
+        for p in available() {
+            let want = if p == Path::Avx512 { Path::Avx2 } else { p };
+            assert_eq!(dispatch(p, Capped), want);
         }
         // A path the CPU lacks falls back to the generic one instead of faulting.
         if let Some(&missing) = Path::ALL.iter().find(|p| !p.is_available()) {

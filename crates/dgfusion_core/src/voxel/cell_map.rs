@@ -3,12 +3,10 @@
 
 use super::grid::{bits_below, DROPPED};
 
-/// A map from cell key to voxel id and member count (open addressing, load factor
-/// <= 1/2), built in a reused table. The count lives in the key's slot, so counting a
-/// point touches only the cache line the lookup fetched.
-pub(super) trait CellMap<'a>: Sized {
-    /// A map for up to `capacity` voxels of up to `max_count` members, in `table` (reset here).
-    fn new(table: &'a mut Vec<u64>, capacity: usize, max_count: usize) -> Self;
+/// A map from cell key to voxel id and member count, built in a reused table. The
+/// count lives in the key's slot, so counting a point touches only the cache line the
+/// lookup fetched.
+pub(super) trait CellMap: Sized {
     /// Prefetches the slots where `key` starts probing.
     fn prefetch(&self, key: u64);
     /// Counts a point of `key`. An absent key opens voxel `next` when `open`. Returns
@@ -17,8 +15,9 @@ pub(super) trait CellMap<'a>: Sized {
     fn add(&mut self, key: u64, next: u32, open: bool) -> (u64, bool);
     /// How [`CellMap::add`] packs a place.
     fn place(&self) -> Place;
-    /// `(key, id, count)` of every voxel.
-    fn for_each(&self, f: impl FnMut(u64, usize, usize));
+    /// Writes the member count of voxel `id` (key `voxel_keys[id]`) to `counts[id]`;
+    /// `counts` has one more entry, a sink that branch-free loops may write to.
+    fn counts(self, voxel_keys: &[u64], counts: &mut [u32]);
 }
 
 /// A point's voxel `(place >> id_shift) & id_mask` and member slot `place & slot_mask`.
@@ -72,7 +71,7 @@ fn reset(table: &mut Vec<u64>, len: usize) -> &mut [u64] {
 }
 
 /// Key, id and count in one `u64`, `key << (id_bits + count_bits) | id << count_bits | count`,
-/// with linear probing.
+/// with linear probing (load factor <= 1/2).
 pub(super) struct PackedMap<'a> {
     slots: &'a mut [u64],
     shift: u32,
@@ -89,14 +88,17 @@ impl PackedMap<'_> {
     }
 }
 
-impl<'a> CellMap<'a> for PackedMap<'a> {
-    fn new(table: &'a mut Vec<u64>, capacity: usize, max_count: usize) -> Self {
+impl<'a> PackedMap<'a> {
+    /// A map for up to `capacity` voxels of up to `max_count` members, in `table` (reset here).
+    pub(super) fn new(table: &'a mut Vec<u64>, capacity: usize, max_count: usize) -> Self {
         let (n, shift) = slots_for(capacity);
         let (count_bits, ids) = (bits_below(max_count as u64 + 1), id_bits(capacity));
         let place = Place { id_shift: count_bits, id_mask: (1 << ids) - 1, slot_mask: (1 << count_bits) - 1 };
         PackedMap { slots: reset(table, n), shift, key_shift: count_bits + ids, place, max_count: max_count as u64 }
     }
+}
 
+impl CellMap for PackedMap<'_> {
     #[inline]
     fn prefetch(&self, key: u64) {
         prefetch_read(self.slots.as_ptr().wrapping_add(home(key, self.shift)));
@@ -122,27 +124,34 @@ impl<'a> CellMap<'a> for PackedMap<'a> {
         self.place
     }
 
-    fn for_each(&self, mut f: impl FnMut(u64, usize, usize)) {
-        for &s in self.slots.iter().filter(|&&s| s != EMPTY) {
+    /// One scan of the table, without branches: empty slots write to the sink (half the
+    /// slots are empty, in no predictable order).
+    fn counts(self, _: &[u64], counts: &mut [u32]) {
+        let sink = counts.len() - 1;
+        for &s in self.slots.iter() {
             let (id, count) = self.place.split(s);
-            f(s >> self.key_shift, id, count);
+            counts[if s == EMPTY { sink } else { id }] = count as u32;
         }
     }
 }
 
-/// Any widths: a slot pair `[key, id << 32 | count]` per entry, linear probing.
+/// Any widths: a slot pair `[key, id << 32 | count]` per entry, linear probing (load
+/// factor <= 1/2).
 pub(super) struct WideMap<'a> {
     slots: &'a mut [u64],
     shift: u32,
     max_count: u64,
 }
 
-impl<'a> CellMap<'a> for WideMap<'a> {
-    fn new(table: &'a mut Vec<u64>, capacity: usize, max_count: usize) -> Self {
+impl<'a> WideMap<'a> {
+    /// A map for up to `capacity` voxels of up to `max_count` members, in `table` (reset here).
+    pub(super) fn new(table: &'a mut Vec<u64>, capacity: usize, max_count: usize) -> Self {
         let (n, shift) = slots_for(capacity);
         WideMap { slots: reset(table, 2 * n), shift, max_count: max_count as u64 }
     }
+}
 
+impl CellMap for WideMap<'_> {
     #[inline]
     fn prefetch(&self, key: u64) {
         prefetch_read(self.slots.as_ptr().wrapping_add(2 * home(key, self.shift)));
@@ -173,10 +182,75 @@ impl<'a> CellMap<'a> for WideMap<'a> {
         Place { id_shift: 32, id_mask: u32::MAX as u64, slot_mask: u32::MAX as u64 }
     }
 
-    fn for_each(&self, mut f: impl FnMut(u64, usize, usize)) {
-        for pair in self.slots.chunks_exact(2).filter(|p| p[0] != EMPTY) {
+    fn counts(self, _: &[u64], counts: &mut [u32]) {
+        let sink = counts.len() - 1;
+        for pair in self.slots.chunks_exact(2) {
             let (id, count) = self.place().split(pair[1]);
-            f(pair[0], id, count);
+            counts[if pair[0] == EMPTY { sink } else { id }] = count as u32;
+        }
+    }
+}
+
+/// A slot per possible key (grids of few cells, such as pillars): `id << count_bits |
+/// count` in a `u32`, no hashing and no probing. The table is all [`DENSE_EMPTY`]
+/// between calls: [`CellMap::counts`] empties the slots it used, so a call costs its
+/// points, not the size of the grid.
+pub(super) struct DenseMap<'a> {
+    slots: &'a mut [u32],
+    place: Place,
+    max_count: u32,
+}
+
+const DENSE_EMPTY: u32 = u32::MAX;
+
+/// Cell keys of at most this many bits get a [`DenseMap`] (a table of up to 8 MB).
+const DENSE_KEY_BITS: u32 = 21;
+
+impl DenseMap<'_> {
+    /// Whether a grid of `key_bits` keys, `capacity` ids and counts up to `max_count` take a dense map.
+    pub(super) fn fits(key_bits: u32, capacity: usize, max_count: usize) -> bool {
+        key_bits <= DENSE_KEY_BITS && id_bits(capacity) + bits_below(max_count as u64 + 1) <= 32
+    }
+
+    /// The map over `table`, grown (with empty slots) to hold every key of `key_bits` bits.
+    pub(super) fn over(table: &mut Vec<u32>, key_bits: u32, capacity: usize, max_count: usize) -> DenseMap<'_> {
+        let len = 1usize << key_bits;
+        if table.len() < len {
+            table.resize(len, DENSE_EMPTY);
+        }
+        let (count_bits, ids) = (bits_below(max_count as u64 + 1), id_bits(capacity));
+        let place = Place { id_shift: count_bits, id_mask: (1 << ids) - 1, slot_mask: (1 << count_bits) - 1 };
+        DenseMap { slots: &mut table[..len], place, max_count: max_count as u32 }
+    }
+}
+
+impl CellMap for DenseMap<'_> {
+    #[inline]
+    fn prefetch(&self, key: u64) {
+        prefetch_read(self.slots.as_ptr().wrapping_add(key as usize));
+    }
+
+    /// `key` must be a key of the grid (`< 2^key_bits`).
+    #[inline(always)]
+    fn add(&mut self, key: u64, next: u32, open: bool) -> (u64, bool) {
+        let slot = &mut self.slots[key as usize];
+        let new = *slot == DENSE_EMPTY;
+        let s = if new { next << self.place.id_shift } else { *slot };
+        let kept = (!new | open) & ((s as u64 & self.place.slot_mask) < self.max_count as u64);
+        *slot = if new & !open { DENSE_EMPTY } else { s + kept as u32 };
+        (if kept { s as u64 } else { DROPPED }, new & open)
+    }
+
+    fn place(&self) -> Place {
+        self.place
+    }
+
+    /// Also empties the slots of `voxel_keys` for the next call.
+    fn counts(self, voxel_keys: &[u64], counts: &mut [u32]) {
+        for (count, &key) in counts.iter_mut().zip(voxel_keys) {
+            let slot = &mut self.slots[key as usize];
+            *count = (*slot as u64 & self.place.slot_mask) as u32;
+            *slot = DENSE_EMPTY;
         }
     }
 }

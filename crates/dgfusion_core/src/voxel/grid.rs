@@ -130,6 +130,10 @@ struct CellKeys<'a, const F: usize> {
 impl<const F: usize> Kernel for CellKeys<'_, F> {
     type Output = ();
     const SITE: Site = Site::VoxelCellKeys;
+    /// The AVX-512 build took 2.5-3.3x the time of the AVX2 one on Zen 4 (1.4-1.9 ms
+    /// against 0.43-0.58 for 300,000 points, with blocks of 8 lanes too): LLVM gathers
+    /// the strided coordinates there.
+    const MAX_PATH: Path = Path::Avx2;
 
     #[inline(always)]
     fn run<S: Isa>(self, _: S) {
@@ -148,8 +152,9 @@ impl<const F: usize> Kernel for CellKeys<'_, F> {
                 for j in 0..KEY_LANES {
                     inside[j] &= (v[j] >= 0.0) & (v[j] < grid.size_f[axis]);
                     let clamped = v[j].max(0.0).min(grid.top[axis]);
-                    // SAFETY: as in `cell_unchecked`.
-                    key[j] |= (unsafe { clamped.to_int_unchecked::<u32>() } as u64) << grid.shift[axis];
+                    // SAFETY: as in `cell_unchecked` (and below 2^30, so a signed
+                    // conversion, the one every path has in vector form, is exact).
+                    key[j] |= (unsafe { clamped.to_int_unchecked::<i32>() } as u32 as u64) << grid.shift[axis];
                 }
             }
             for j in 0..KEY_LANES {

@@ -10,22 +10,23 @@
 //!   empty slots are zero.
 //!
 //! Instead of spconv's dense grid of cell -> voxel ids (332 MB for a nuScenes-sized
-//! grid) a small open-addressing hash table is keyed by the cell. The passes:
+//! grid) a small open-addressing hash table is keyed by the cell; grids of up to 2^21
+//! keys (pillars: 540 x 540) get a dense table of `u32`, which needs no hashing or
+//! probing and is emptied slot by slot after use. The passes:
 //! 1. cell keys of all points, in parallel and in vector lanes;
 //! 2. one sequential pass assigns voxel ids and member slots in input order (that
-//!    order defines the numbering), counting members in the hash slots;
+//!    order defines the numbering), counting members in the map's slots;
 //! 3. the member rows are copied out voxel by voxel (CSR order), reading the points
 //!    in input order;
 //! 4. the voxel buffer is filled in parallel from those contiguous rows, blocks
 //!    assembled in cache and streamed to memory with non-temporal stores.
 //!
 //! The output does not depend on the thread count. The working memory of passes 1-3
-//! (about 10 MB for a 300,000-point sweep) is kept between calls.
+//! (about 10 MB for a 300,000-point sweep, and up to 8 MB of dense table) is kept
+//! between calls.
 //!
 //! Modules: `grid` (the grid and pass 1), `cell_map` (the maps of pass 2),
 //! `fill` (pass 4); the passes are put together here.
-
-use std::marker::PhantomData;
 
 use rayon::prelude::*;
 
@@ -61,7 +62,7 @@ mod cell_map;
 mod fill;
 mod grid;
 
-use cell_map::{CellMap, PackedMap, Place, WideMap};
+use cell_map::{CellMap, DenseMap, PackedMap, Place, WideMap};
 use fill::{fill_chunk, FILL_CHUNK};
 pub use grid::VoxelGrid;
 use grid::{cell_keys, DROPPED};
@@ -92,6 +93,8 @@ pub(super) struct Scratch {
     keys: Vec<u64>,
     /// Hash table of the cell map.
     table: Vec<u64>,
+    /// Table of a [`DenseMap`], all empty between calls.
+    dense: Vec<u32>,
     /// Per voxel, in order of first point: its cell key and the row where its members
     /// start in `rows` (one more entry: the end).
     voxel_keys: Vec<u64>,
@@ -127,30 +130,42 @@ fn set_len<T: Copy + Default>(v: &mut Vec<T>, len: usize, argument: &'static str
 const PREFETCH_DISTANCE: usize = 16;
 
 /// The sequential pass: input order defines voxel ids and member order. Turns each
-/// key of `s.keys` into the point's place (or [`DROPPED`]) and fills `voxel_keys` and
-/// `offsets`; returns the number of voxels and how places are packed. Compiled for
-/// BMI2 on the x86 paths: the shifts of a [`PackedMap`] by its run-time field widths
-/// then take one instruction instead of three.
-fn assign<'a, M: CellMap<'a>>(path: Path, s: &'a mut Scratch, slots: usize, max_voxels: usize) -> Result<(usize, Place)> {
-    simd::dispatch(path, Assign::<M> { s, slots, max_voxels, map: PhantomData })
+/// key of `keys` into the point's place (or [`DROPPED`]), writes the voxels' keys in
+/// order of first point to `voxel_keys` and their member offsets to `offsets`; returns
+/// the number of voxels and how places are packed. Compiled for BMI2 on the x86 paths:
+/// the shifts of a [`PackedMap`] by its run-time field widths then take one instruction
+/// instead of three.
+fn assign<M: CellMap>(
+    path: Path,
+    keys: &mut [u64],
+    map: M,
+    voxel_keys: &mut Vec<u64>,
+    offsets: &mut Vec<u32>,
+    max_voxels: usize,
+) -> Result<(usize, Place)> {
+    simd::dispatch(path, Assign { keys, map, voxel_keys, offsets, max_voxels })
 }
 
 struct Assign<'a, M> {
-    s: &'a mut Scratch,
-    slots: usize,
+    keys: &'a mut [u64],
+    map: M,
+    voxel_keys: &'a mut Vec<u64>,
+    offsets: &'a mut Vec<u32>,
     max_voxels: usize,
-    map: PhantomData<M>,
 }
 
-impl<'a, M: CellMap<'a>> Kernel for Assign<'a, M> {
+impl<M: CellMap> Kernel for Assign<'_, M> {
     type Output = Result<(usize, Place)>;
     const SITE: Site = Site::VoxelAssign;
 
     #[inline(always)]
     fn run<S: Isa>(self, _: S) -> Self::Output {
-        let Assign { s, slots, max_voxels, .. } = self;
-        let Scratch { keys, table, voxel_keys, offsets, .. } = s;
-        let mut map = M::new(table, max_voxels, slots);
+        let Assign { keys, mut map, voxel_keys, offsets, max_voxels } = self;
+        // Allocated before the map is touched: nothing may fail between its first `add`
+        // and `counts`, which leaves a dense map empty for the next call.
+        set_len(voxel_keys, max_voxels + 1, "max_voxels")?;
+        set_len(offsets, max_voxels + 2, "max_voxels")?;
+        let place = map.place();
         let mut num_voxels = 0usize;
         for i in 0..keys.len() {
             if let Some(&ahead) = keys.get(i + PREFETCH_DISTANCE) {
@@ -162,21 +177,23 @@ impl<'a, M: CellMap<'a>> Kernel for Assign<'a, M> {
             if key != DROPPED {
                 let (placed, opened) = map.add(key, num_voxels as u32, num_voxels < max_voxels);
                 keys[i] = placed;
+                // Written whether or not the voxel opened (a select, not a branch): the
+                // next voxel overwrites a key that opened none.
+                voxel_keys[num_voxels] = key;
                 num_voxels += opened as usize;
             }
         }
-        set_len(voxel_keys, num_voxels, "max_voxels")?;
-        set_len(offsets, num_voxels + 1, "max_voxels")?;
-        map.for_each(|key, id, count| {
-            voxel_keys[id] = key;
-            offsets[id + 1] = count as u32;
-        });
+        voxel_keys.truncate(num_voxels);
+        // Counts of voxels 0..num_voxels at offsets[1..], then the sink entry.
+        map.counts(voxel_keys, &mut offsets[1..num_voxels + 2]);
+        offsets.truncate(num_voxels + 1);
+        offsets[0] = 0;
         let mut total = 0;
         for o in offsets.iter_mut() {
             total += *o;
             *o = total;
         }
-        Ok((num_voxels, map.place()))
+        Ok((num_voxels, place))
     }
 }
 
@@ -235,6 +252,39 @@ pub fn voxelize_on(
     max_points: usize,
     max_voxels: usize,
 ) -> Result<Voxels> {
+    voxelize_with(path, None, points, num_features, grid, max_points, max_voxels)
+}
+
+/// The cell maps, fastest first: [`DenseMap`] for grids of few cells (pillars), else a
+/// hash table, [`PackedMap`] where key, id and count share a `u64`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum MapKind {
+    Dense,
+    Packed,
+    Wide,
+}
+
+impl MapKind {
+    fn fits(self, key_bits: u32, max_voxels: usize, slots: usize) -> bool {
+        match self {
+            MapKind::Dense => DenseMap::fits(key_bits, max_voxels, slots),
+            MapKind::Packed => PackedMap::fits(key_bits, max_voxels, slots),
+            MapKind::Wide => true,
+        }
+    }
+}
+
+/// [`voxelize_on`] with the cell map `map` (the first that fits when `None`, or when
+/// `map` does not fit).
+fn voxelize_with(
+    path: Path,
+    map: Option<MapKind>,
+    points: &[f32],
+    num_features: usize,
+    grid: &VoxelGrid,
+    max_points: usize,
+    max_voxels: usize,
+) -> Result<Voxels> {
     let n = check_points(points, num_features)?;
     if max_points == 0 {
         return Err(Error::invalid("max_points_per_voxel", "expected a value >= 1, got 0"));
@@ -245,13 +295,18 @@ pub fn voxelize_on(
     let too_large = || Error::invalid("max_points_per_voxel", "the voxel buffer does not fit in memory");
     // The fill splits the buffer into FILL_CHUNK voxels a job: that size must not wrap either.
     let stride = max_points.checked_mul(num_features).filter(|s| s.checked_mul(FILL_CHUNK).is_some()).ok_or_else(too_large)?;
-    let wide = !PackedMap::fits(grid.key_bits, max_voxels, slots);
+    let fits = |m: &MapKind| m.fits(grid.key_bits, max_voxels, slots);
+    let map = map.filter(fits).or_else(|| [MapKind::Dense, MapKind::Packed, MapKind::Wide].into_iter().find(fits)).unwrap_or(MapKind::Wide);
     let mut s = take_scratch();
     let out = threads::install(|| {
         set_len(&mut s.keys, n, "points")?;
         cell_keys(path, &mut s.keys, points, num_features, grid);
-        let (m, place) =
-            if wide { assign::<WideMap>(path, &mut s, slots, max_voxels)? } else { assign::<PackedMap>(path, &mut s, slots, max_voxels)? };
+        let Scratch { keys, table, dense, voxel_keys, offsets, .. } = &mut s;
+        let (m, place) = match map {
+            MapKind::Dense => assign(path, keys, DenseMap::over(dense, grid.key_bits, max_voxels, slots), voxel_keys, offsets, max_voxels)?,
+            MapKind::Packed => assign(path, keys, PackedMap::new(table, max_voxels, slots), voxel_keys, offsets, max_voxels)?,
+            MapKind::Wide => assign(path, keys, WideMap::new(table, max_voxels, slots), voxel_keys, offsets, max_voxels)?,
+        };
         by_width!(gather_rows, num_features, &mut s, place, points, num_features)?;
         // Parallel fill: every value written once, no separate zeroing pass.
         let mut voxels: Vec<f32> = recycled(m.checked_mul(stride).ok_or_else(too_large)?, "max_points_per_voxel")?;
@@ -453,8 +508,28 @@ mod tests {
     }
 
     #[test]
+    fn every_cell_map_agrees_with_the_reference() {
+        // Grids of 19-bit keys take every map; calls in turn share (and must leave clean)
+        // the dense table.
+        let f = 4;
+        let pts = uniform(12_001 * f, -2.5, 2.5, 3);
+        for (vs, max_points, max_voxels) in [([0.05, 0.05, 0.1], 3, 5_000), ([0.1, 0.1, 0.2], 2, 100_000), ([0.5, 0.5, 1.0], 40, 7)] {
+            let grid = VoxelGrid::new(vs, R).unwrap();
+            let want = reference(&pts, f, vs, R, max_points, max_voxels);
+            for map in [MapKind::Dense, MapKind::Packed, MapKind::Wide, MapKind::Dense] {
+                assert!(map.fits(grid.key_bits, max_voxels, max_points));
+                let got = voxelize_with(Path::Generic, Some(map), &pts, f, &grid, max_points, max_voxels).unwrap();
+                assert!(got == want, "{map:?}, voxel {vs:?}");
+            }
+        }
+        // Keys of 22 bits and more take a hash table.
+        let grid = VoxelGrid::new([0.01, 0.01, 0.1], R).unwrap();
+        assert!(!MapKind::Dense.fits(grid.key_bits, 10, 10) && MapKind::Packed.fits(grid.key_bits, 10, 10));
+    }
+
+    #[test]
     fn voxels_longer_than_a_fill_block() {
-        // 3000 slots of 5 floats: every voxel is longer than BLOCK_FLOATS.
+        // 3000 slots of 5 floats: a voxel longer than its members' rows and the rows after them.
         let (vs, f) = ([0.5, 0.5, 1.0], 5);
         let pts = uniform(2_500 * f, -2.2, 2.2, 11);
         for threads_n in [1, 2] {
