@@ -34,6 +34,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import shutil
 import statistics
 import sys
@@ -173,15 +174,16 @@ def run_study(s: StudySettings, out: Path, *, train_data=None, dev_data=None, ev
     split = s.eval_split or ("val" if given else "train")
     _gt_database(roots["train"])
     clock.line(f"stage 1: transfusion_l_small, {s.stage1_steps} steps")
+    trained: list[bool] = []  # per training: whether it ran here (False: reused from `work`)
     stage1 = _train(work / "runs", "stage1", "transfusion_l_small", {}, roots["train"], s.stage1_steps, s.stage1_lr,
-                    seed=0, s=s)
+                    seed=0, s=s, trained=trained)
     clock.tick()
     runs: dict[str, dict[int, dict]] = {v.name: {} for v in rows}
     for seed in s.seeds:
         for v in rows:
             clock.line(f"stage 2: {v.name}, seed {seed}, {s.stage2_steps} steps from stage 1")
             ckpt = _train(work / "runs", f"{_slug(v.name)}_seed{seed}", v.base, v.overrides, roots["train"],
-                          s.stage2_steps, s.stage2_lr, seed=seed, s=s, init_from=stage1)
+                          s.stage2_steps, s.stage2_lr, seed=seed, s=s, init_from=stage1, trained=trained)
             clock.tick()
             clock.line(f"evaluate {v.name}, seed {seed}, on the {s.on} set")
             runs[v.name][seed] = _evaluate(ckpt.parent.parent, ckpt, roots[s.on], split,
@@ -192,6 +194,8 @@ def run_study(s: StudySettings, out: Path, *, train_data=None, dev_data=None, ev
               "variants": {v.name: {"base": v.base, "overrides": v.overrides} for v in rows},
               "runs": {name: {str(seed): r for seed, r in per.items()} for name, per in runs.items()}}
     result["summary"] = summarise(runs)
+    result["run_time"] = {"wall_min": round((time.perf_counter() - clock.start) / 60, 2), "machine": _machine(),
+                          "trainings": len(trained), "reused": trained.count(False)}
     (out / "quality.json").write_text(json.dumps(result, indent=2, default=_json_default))
     plot = _plot(result["summary"], out / "map_by_subset.png")
     (out / "report.md").write_text(to_markdown(result, plot))
@@ -227,7 +231,7 @@ def _gt_database(data_root: Path) -> None:
 
 
 def _train(runs: Path, name: str, base: str, overrides: dict, data_root: Path, steps: int, lr: float, *, seed: int,
-           s: StudySettings, init_from: Path | None = None) -> Path:
+           s: StudySettings, init_from: Path | None = None, trained: list[bool]) -> Path:
     """Trains one model (``dgfusion train CONFIG --init-from``); returns its last checkpoint.
 
     The run lives in ``runs/NAME-HASH``, the hash of its config, data and start, so a finished run
@@ -243,7 +247,8 @@ def _train(runs: Path, name: str, base: str, overrides: dict, data_root: Path, s
     text = yaml.safe_dump(cfg)
     key = hashlib.sha256(f"{text}\n{data_root}\n{init_from}".encode()).hexdigest()[:10]
     work = runs / f"{name}-{key}"
-    if (work / "done").is_file():
+    trained.append(not (work / "done").is_file())
+    if not trained[-1]:
         return (work / "run" / "latest.pth").resolve()
     if work.exists():
         shutil.rmtree(work)
@@ -280,6 +285,16 @@ def _activity(metrics_path: Path) -> dict[str, float] | None:
 
 
 # --------------------------------------------------------------------------- report
+
+
+def _machine() -> str:
+    """The CPU and the threads torch used (``benchmarks/machine.py`` reads the model)."""
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from machine import cpu_model
+
+    return f"{cpu_model()}, {os.cpu_count()} logical CPUs, {torch.get_num_threads()} torch threads"
 
 
 def summarise(runs: dict[str, dict[int, dict]]) -> dict[str, dict[str, dict[str, float]]]:
@@ -323,6 +338,7 @@ def to_markdown(result: dict, plot: Path | None) -> str:
         f"`transfusion_l_small` {s['stage1_steps']} steps (lr {s['stage1_lr']:g}); stage 2 {s['stage2_steps']} "
         f"steps (lr {s['stage2_lr']:g}) from it; gamma {s['gamma']:g}, eta {s['eta']:g}.",
         f"Data: {result['data']}.", "",
+        _run_time(result.get("run_time")),
         result["settings_note"], "",
         "Mean ± standard deviation over seeds (mAP and recall in %; activity: per sample, its map-change rows in %).", "",
         "| row | " + " | ".join(names) + " |", "|---|" + "---|" * len(names),
@@ -339,6 +355,13 @@ def to_markdown(result: dict, plot: Path | None) -> str:
     if plot is not None:
         lines += ["", f"![mAP by subset]({plot.name})"]
     return "\n".join(lines) + "\n"
+
+
+def _run_time(t: dict | None) -> str:
+    if not t:
+        return ""
+    reused = f", {t['reused']} of them reused from the work folder" if t["reused"] else ", none reused"
+    return f"Wall time {t['wall_min']:g} min for {t['trainings']} trainings{reused}; {t['machine']}.\n"
 
 
 def _cell(stats: dict | None, row: str) -> str:

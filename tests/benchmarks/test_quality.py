@@ -34,6 +34,13 @@ def test_quick_study_reports_every_row_and_repeats_bit_for_bit(tmp_path):
         results = [json.loads((d / "eval" / name / "results_nusc.json").read_text())["results"] for d in (first, second)]
         assert results[0] == results[1] and any(results[0].values())  # the same boxes and scores, and some boxes
 
+    # the report says how long the study took, where, and how many trainings it reused
+    for run, d in zip((a, b), (first, second)):
+        assert run["run_time"]["trainings"] == 3 and run["run_time"]["reused"] == 0 and run["run_time"]["wall_min"] > 0
+        assert "for 3 trainings, none reused" in (d / "report.md").read_text()
+    assert quality.main(["--quick", "--seeds", "0", "--out", str(tmp_path / "c"), "--work", str(first)]) == 0
+    assert json.loads((tmp_path / "c" / "quality.json").read_text())["run_time"]["reused"] == 3
+
     summary = a["summary"]
     assert set(summary) == {"BEVFusion", "DGFusion"}
     rows = summary["DGFusion"]
