@@ -190,7 +190,7 @@ def run_study(s: StudySettings, out: Path, *, train_data=None, dev_data=None, ev
                                            out / "eval" / f"{_slug(v.name)}_seed{seed}")
             clock.tick()
     result = {"settings": dataclasses.asdict(s), "settings_note": SETTINGS_NOTE,
-              "data": {k: str(v) for k, v in roots.items()}, "stage1_checkpoint": str(stage1),
+              "data": {k: str(v) for k, v in roots.items()}, "eval_split": split, "stage1_checkpoint": str(stage1),
               "variants": {v.name: {"base": v.base, "overrides": v.overrides} for v in rows},
               "runs": {name: {str(seed): r for seed, r in per.items()} for name, per in runs.items()}}
     result["summary"] = summarise(runs)
@@ -269,7 +269,8 @@ def _evaluate(work: Path, checkpoint: Path, data_root: Path, split: str, out: Pa
     cfg = load_config(work / "config_in.yaml")
     summary = evaluate(cfg, checkpoint, data_root, out_dir=out, eval_set=split, progress=False, breakdown=True)
     breakdown = json.loads((out / "breakdown.json").read_text())
-    return {"mAP": summary["mean_ap"], "NDS": summary["nd_score"],
+    samples = len(json.loads((out / "results_nusc.json").read_text())["results"])
+    return {"mAP": summary["mean_ap"], "NDS": summary["nd_score"], "samples": samples,
             "subsets": {row["name"]: {"mAP": row["mAP"], "mAP_present": row["mAP_present"], "num_gt": row["num_gt"],
                                       "recall": row["recall"]["recall"]} for row in breakdown["subsets"]},
             "activity": _activity(out / "metrics.json")}
@@ -337,7 +338,7 @@ def to_markdown(result: dict, plot: Path | None) -> str:
         f"Evaluated on the **{s['on']}** set; seeds {', '.join(map(str, s['seeds']))}; stage 1 "
         f"`transfusion_l_small` {s['stage1_steps']} steps (lr {s['stage1_lr']:g}); stage 2 {s['stage2_steps']} "
         f"steps (lr {s['stage2_lr']:g}) from it; gamma {s['gamma']:g}, eta {s['eta']:g}.",
-        f"Data: {result['data']}.", "",
+        f"Data: {result['data']}; evaluated on {_evaluated(result)}.", "",
         _run_time(result.get("run_time")),
         result["settings_note"], "",
         "Mean ± standard deviation over seeds (mAP and recall in %; activity: per sample, its map-change rows in %).", "",
@@ -355,6 +356,13 @@ def to_markdown(result: dict, plot: Path | None) -> str:
     if plot is not None:
         lines += ["", f"![mAP by subset]({plot.name})"]
     return "\n".join(lines) + "\n"
+
+
+def _evaluated(result: dict) -> str:
+    """Which samples the rows are measured on: the split and its size."""
+    samples = {r.get("samples") for per in result["runs"].values() for r in per.values()}
+    size = f", {samples.pop()} samples" if len(samples) == 1 and None not in samples else ""
+    return f"the `{result.get('eval_split', '?')}` split of the {result['settings']['on']} set{size}"
 
 
 def _run_time(t: dict | None) -> str:

@@ -41,6 +41,12 @@ def test_quick_study_reports_every_row_and_repeats_bit_for_bit(tmp_path):
     assert quality.main(["--quick", "--seeds", "0", "--out", str(tmp_path / "c"), "--work", str(first)]) == 0
     assert json.loads((tmp_path / "c" / "quality.json").read_text())["run_time"]["reused"] == 3
 
+    # ... and which samples it measured: every sample of the evaluated split
+    splits = json.loads((data / "eval" / "splits.json").read_text())
+    expected = len(splits["train"]) * splits["generator"]["samples_per_scene"]
+    assert {r["samples"] for per in a["runs"].values() for r in per.values()} == {expected}
+    assert f"the `train` split of the eval set, {expected} samples" in (first / "report.md").read_text()
+
     summary = a["summary"]
     assert set(summary) == {"BEVFusion", "DGFusion"}
     rows = summary["DGFusion"]
