@@ -338,7 +338,8 @@ def to_markdown(result: dict, plot: Path | None) -> str:
         f"Evaluated on the **{s['on']}** set; seeds {', '.join(map(str, s['seeds']))}; stage 1 "
         f"`transfusion_l_small` {s['stage1_steps']} steps (lr {s['stage1_lr']:g}); stage 2 {s['stage2_steps']} "
         f"steps (lr {s['stage2_lr']:g}) from it; gamma {s['gamma']:g}, eta {s['eta']:g}.",
-        f"Data: {result['data']}; evaluated on {_evaluated(result)}.", "",
+        f"Data (generator seeds {'/'.join(map(str, s['data_seeds']))} where the study made it): "
+        + ", ".join(f"{k} `{v}`" for k, v in result["data"].items()) + f"; evaluated on {_evaluated(result)}.", "",
         _run_time(result.get("run_time")),
         result["settings_note"], "",
         "Mean ± standard deviation over seeds (mAP and recall in %; activity: per sample, its map-change rows in %).", "",
