@@ -338,8 +338,7 @@ def to_markdown(result: dict, plot: Path | None) -> str:
         f"Evaluated on the **{s['on']}** set; seeds {', '.join(map(str, s['seeds']))}; stage 1 "
         f"`transfusion_l_small` {s['stage1_steps']} steps (lr {s['stage1_lr']:g}); stage 2 {s['stage2_steps']} "
         f"steps (lr {s['stage2_lr']:g}) from it; gamma {s['gamma']:g}, eta {s['eta']:g}.",
-        f"Data (generator seeds {'/'.join(map(str, s['data_seeds']))} where the study made it): "
-        + ", ".join(f"{k} `{v}`" for k, v in result["data"].items()) + f"; evaluated on {_evaluated(result)}.", "",
+        _data_line(result), "",
         _run_time(result.get("run_time")),
         result["settings_note"], "",
         "Mean ± standard deviation over seeds (mAP and recall in %; activity: per sample, its map-change rows in %).", "",
@@ -357,6 +356,14 @@ def to_markdown(result: dict, plot: Path | None) -> str:
     if plot is not None:
         lines += ["", f"![mAP by subset]({plot.name})"]
     return "\n".join(lines) + "\n"
+
+
+def _data_line(result: dict) -> str:
+    """The data roots (a dict of set name -> root) and which samples were evaluated."""
+    data, seeds = result["data"], result["settings"].get("data_seeds")
+    roots = ", ".join(f"{k} `{v}`" for k, v in data.items()) if isinstance(data, dict) else str(data)
+    made = f" (generator seeds {'/'.join(map(str, seeds))} where the study made it)" if seeds else ""
+    return f"Data{made}: {roots}; evaluated on {_evaluated(result)}."
 
 
 def _evaluated(result: dict) -> str:
