@@ -182,6 +182,7 @@ def near_by_formula(grid: BevGrid, boxes: torch.Tensor) -> torch.Tensor:
 @pytest.mark.parametrize("fuse_context_map", [False, True])  # True: PGIE acts on IFG's context map, not F_C
 def test_eval_forward_records_what_the_hooks_see(fuse_context_map):
     model = small(fuse_context_map=fuse_context_map).eval()
+    model.measure_enhancement = True
     if fuse_context_map:  # GCNet's value starts at zero (an identity block): make the context map differ from F_C
         torch.nn.init.normal_(model.ifg.context.value.weight)
     batch = make_batch(dgfusion_small(), batch_size=2, num_boxes=3)
@@ -218,6 +219,7 @@ def test_eval_forward_records_what_the_hooks_see(fuse_context_map):
 
 def test_switched_off_module_gives_none_and_training_records_nothing():
     model = small(use_pgie=False).eval()
+    model.measure_enhancement = True
     batch = make_batch(dgfusion_small(), batch_size=2, num_boxes=3)
     maps = random_maps(model, 2)
     seen = recorded_maps(model, batch, maps)
@@ -243,5 +245,14 @@ def test_run_inference_adds_the_measurement_up():
     run_inference(model, dataset, torch.device("cpu"), progress=False, activity=activity)
     s = activity.summary()
     assert s["samples"] == 2 and len(records) == 2
+    assert model.measure_enhancement is False  # on for the loop only
     for key in ("pgie_change", "igpe_change", "near_gt_cells"):
         assert s[key] == pytest.approx(sum(getattr(r, key) for r in records) / 2), key
+
+
+def test_eval_forward_measures_nothing_unless_asked():
+    """Off by default: predict and profile do not pay for the measurement."""
+    model = small().eval()
+    batch = make_batch(dgfusion_small(), batch_size=2, num_boxes=3)
+    recorded_maps(model, batch, random_maps(model, 2))
+    assert model.last_enhancement == [] and len(model.last_matches) == 2

@@ -48,7 +48,8 @@ def run_inference(
 
     ``amp_dtype`` (float16 / bfloat16): autocast on CUDA; ignored on the CPU. ``activity``
     (an :class:`~dgfusion.models.dgfusion.activity.InstanceActivity`) adds up the
-    model's ``last_matches`` and ``last_enhancement`` after each batch.
+    model's ``last_matches`` and ``last_enhancement`` after each batch (DGFusion's
+    ``measure_enhancement`` is on for the loop, then as it was).
     """
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers, collate_fn=collate)
     model.to(device).eval()
@@ -61,7 +62,7 @@ def run_inference(
         bar = tqdm(total=len(dataset), desc="inference", dynamic_ncols=True, mininterval=1.0)
     use_amp = amp_dtype is not None and device.type == "cuda"
     autocast = torch.autocast(device_type="cuda", dtype=amp_dtype) if use_amp else contextlib.nullcontext()
-    with torch.no_grad(), autocast:
+    with torch.no_grad(), autocast, _measuring_enhancement(model, activity is not None):
         for batch in loader:
             out = model(batch.to(device, non_blocking=True))
             if not isinstance(out, list) or len(out) != batch.batch_size:
@@ -76,6 +77,19 @@ def run_inference(
     if bar is not None:
         bar.close()
     return detections, metas
+
+
+@contextlib.contextmanager
+def _measuring_enhancement(model: nn.Module, on: bool):
+    """DGFusion's map-change measurement on for the block when ``on`` (a model without it: nothing)."""
+    before = getattr(model, "measure_enhancement", None)
+    if on and before is not None:
+        model.measure_enhancement = True
+    try:
+        yield
+    finally:
+        if before is not None:
+            model.measure_enhancement = before
 
 
 def load_detector(cfg: DetectorConfig, checkpoint: str | Path) -> nn.Module:

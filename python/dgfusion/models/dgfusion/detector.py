@@ -32,9 +32,12 @@ class DGFusion(BEVFusion):
 
     ``last_matches``: the :class:`SampleMatches` of each sample of the last forward
     (EIP / C-HIP / L-HIP indices with the instances' centres, labels and scores).
-    ``last_enhancement``: in eval mode, the :class:`SampleEnhancement` of each sample of the
-    last forward (how much PGIE changed the camera map it received and IGPE changed ``F_L``,
-    overall and near the GT centres); empty after a training forward.
+    ``last_enhancement``: with ``measure_enhancement`` on, in eval mode, the
+    :class:`SampleEnhancement` of each sample of the last forward (how much PGIE changed the
+    camera map it received and IGPE changed ``F_L``, overall and near the GT centres); else
+    empty. ``measure_enhancement`` is off by default (the measurement costs about 5% of a
+    ``dgfusion_small`` eval forward on a CPU: not for predict or profile); ``run_inference``
+    turns it on while it collects an ``InstanceActivity``.
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
@@ -45,6 +48,7 @@ class DGFusion(BEVFusion):
         self.dg = self.cfg.dgfusion  # the model's own copy
         self.last_matches: list[SampleMatches] = []
         self.last_enhancement: list[SampleEnhancement] = []
+        self.measure_enhancement = False
         if not self.dg.use_instance_match:
             return
         lidar_channels, camera_channels = cfg.lidar.out_channels, cfg.camera.out_channels
@@ -79,7 +83,7 @@ class DGFusion(BEVFusion):
                 losses["loss_cos"] = l4 * self.cos_loss(pgie.eip_lidar, pgie.eip_camera)
         if self.dg.use_igpe:
             lidar_out = self.igpe(lidar_bev, ifg.lidar, ifg.camera, matches)
-        if not self.training:
+        if self.measure_enhancement and not self.training:
             # Pairs can form and still leave the maps almost as they were: evaluate reports how much.
             gt_boxes = getattr(batch, "gt_boxes", None)
             self.last_enhancement = measure_enhancement(
