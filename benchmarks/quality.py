@@ -247,8 +247,9 @@ def _train(runs: Path, name: str, base: str, overrides: dict, data_root: Path, s
     text = yaml.safe_dump(cfg)
     key = hashlib.sha256(f"{text}\n{data_root}\n{init_from}".encode()).hexdigest()[:10]
     work = runs / f"{name}-{key}"
-    trained.append(not (work / "done").is_file())
-    if not trained[-1]:
+    reused = (work / "done").is_file()
+    trained.append(not reused)
+    if reused:
         return (work / "run" / "latest.pth").resolve()
     if work.exists():
         shutil.rmtree(work)
@@ -269,17 +270,17 @@ def _evaluate(work: Path, checkpoint: Path, data_root: Path, split: str, out: Pa
     cfg = load_config(work / "config_in.yaml")
     summary = evaluate(cfg, checkpoint, data_root, out_dir=out, eval_set=split, progress=False, breakdown=True)
     breakdown = json.loads((out / "breakdown.json").read_text())
-    samples = len(json.loads((out / "results_nusc.json").read_text())["results"])
-    return {"mAP": summary["mean_ap"], "NDS": summary["nd_score"], "samples": samples,
+    metrics = json.loads((out / "metrics.json").read_text())
+    return {"mAP": summary["mean_ap"], "NDS": summary["nd_score"], "samples": metrics["num_samples"],
             "subsets": {row["name"]: {"mAP": row["mAP"], "mAP_present": row["mAP_present"], "num_gt": row["num_gt"],
                                       "recall": row["recall"]["recall"]} for row in breakdown["subsets"]},
-            "activity": _activity(out / "metrics.json")}
+            "activity": _activity(metrics)}
 
 
-def _activity(metrics_path: Path) -> dict[str, float] | None:
+def _activity(metrics: dict) -> dict[str, float] | None:
     """``evaluate``'s instance-module activity (None for BEVFusion): how often EIP / C-HIP / L-HIP
     were non-empty per sample, their mean sizes, and the instances per sample."""
-    activity = json.loads(metrics_path.read_text()).get("instance_activity")
+    activity = metrics.get("instance_activity")
     if not activity:
         return None
     return {k: v for k, v in activity.items() if k != "samples"}
