@@ -3,6 +3,13 @@
 //! Run: `DGFUSION_NUM_THREADS=1 cargo run --release --example kernel_timing`. The
 //! workloads are those of `benchmarks/` (sizes, not the exact point clouds): the issue's
 //! goals are judged there, against the peers; this table compares the paths.
+//!
+//! `DGFUSION_POINTS=FILE` times the voxel kernels on the rows of `FILE` instead of
+//! uniform points: raw little-endian `f32`, 5 columns, such as the benchmark's LiDAR
+//! sweep, written by
+//! `python -c "import sys; sys.path.insert(0, 'benchmarks'); from bench_ops import lidar_sweeps; lidar_sweeps(300_000).tofile('sweep.bin')"`.
+//! The two differ where it matters: a sweep in firing order drops points in runs and
+//! revisits cells a beam later, uniform points do neither.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -56,12 +63,29 @@ fn boxes(rng: &mut Lcg, n: usize, extent: f32) -> Vec<Box3d> {
         .collect()
 }
 
+/// Rows of 5 little-endian `f32` from `file` (a panic naming the variable when it has none).
+fn read_points(file: &std::ffi::OsStr) -> Vec<f32> {
+    let bytes = std::fs::read(file).unwrap_or_else(|e| panic!("DGFUSION_POINTS: cannot read {}: {e}", file.to_string_lossy()));
+    if bytes.is_empty() || !bytes.len().is_multiple_of(20) {
+        panic!("DGFUSION_POINTS: expected rows of 5 f32 (20 bytes), got {} bytes", bytes.len());
+    }
+    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+}
+
 fn main() {
     threads::set_num_threads(1).unwrap();
     let mut rng = Lcg(7);
     // 300,000 points of 5 features over the nuScenes range (a third outside it).
-    let points: Vec<f32> =
+    let uniform: Vec<f32> =
         (0..300_000).flat_map(|_| [rng.range(-70.0, 70.0), rng.range(-70.0, 70.0), rng.range(-6.0, 4.0), rng.next(), rng.next()]).collect();
+    let (points, source) = match std::env::var_os("DGFUSION_POINTS") {
+        Some(file) => {
+            let points = read_points(&file);
+            let source = format!("the {} points of {}", points.len() / 5, file.to_string_lossy());
+            (points, source)
+        }
+        None => (uniform, "300,000 uniform points".to_string()),
+    };
     let range = [-54.0, -54.0, -5.0, 54.0, 54.0, 3.0];
     let voxels = VoxelGrid::new([0.075, 0.075, 0.2], range).unwrap();
     let pillars = VoxelGrid::new([0.2, 0.2, 8.0], range).unwrap();
@@ -90,6 +114,7 @@ fn main() {
     let scores: Vec<f32> = (0..1000).map(|_| rng.next()).collect();
 
     let paths = simd::available();
+    println!("voxel kernels on {source}\n");
     print!("| kernel (one thread, ms) |");
     for p in &paths {
         print!(" {p} |");
@@ -98,13 +123,9 @@ fn main() {
     println!("|---|{}---|", "---|".repeat(paths.len()));
     type Run<'a> = Box<dyn Fn(Path) + 'a>;
     let rows: Vec<(&str, usize, Run)> = vec![
-        (
-            "voxelize 300k pts, 0.075 x 0.075 x 0.2, P=10",
-            15,
-            Box::new(|p| drop(black_box(voxelize_on(p, &points, 5, &voxels, 10, 120_000)))),
-        ),
+        ("voxelize 0.075 x 0.075 x 0.2, P=10", 15, Box::new(|p| drop(black_box(voxelize_on(p, &points, 5, &voxels, 10, 120_000))))),
         ("voxelize pillars 0.2 x 0.2 x 8, P=32", 15, Box::new(|p| drop(black_box(voxelize_on(p, &points, 5, &pillars, 32, 30_000))))),
-        ("dynamic_voxelize 300k pts", 15, Box::new(|p| drop(black_box(dynamic_voxelize_on(p, &points, 5, &voxels))))),
+        ("dynamic_voxelize 0.075 x 0.075 x 0.2", 15, Box::new(|p| drop(black_box(dynamic_voxelize_on(p, &points, 5, &voxels))))),
         ("DIPM 200 x 200 x 256", 200, Box::new(|p| drop(black_box(match_instances_on(p, &l, &c, 0.7, &groups))))),
         (
             "heatmap peaks 10 x 180 x 180, k=500",
