@@ -235,6 +235,7 @@ unsafe fn run_avx512<K: Kernel>(kernel: K) -> K::Output {
 pub enum Site {
     VoxelCellKeys,
     VoxelAssign,
+    VoxelFill,
     MatchingFinite,
     MatchingSweep,
     MatchingSimilarity,
@@ -242,13 +243,21 @@ pub enum Site {
 }
 
 impl Site {
-    pub const ALL: [Site; 6] =
-        [Site::VoxelCellKeys, Site::VoxelAssign, Site::MatchingFinite, Site::MatchingSweep, Site::MatchingSimilarity, Site::PeaksWindowMax];
+    pub const ALL: [Site; 7] = [
+        Site::VoxelCellKeys,
+        Site::VoxelAssign,
+        Site::VoxelFill,
+        Site::MatchingFinite,
+        Site::MatchingSweep,
+        Site::MatchingSimilarity,
+        Site::PeaksWindowMax,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
             Site::VoxelCellKeys => "voxel.cell_keys",
             Site::VoxelAssign => "voxel.assign",
+            Site::VoxelFill => "voxel.fill",
             Site::MatchingFinite => "matching.finite",
             Site::MatchingSweep => "matching.sweep",
             Site::MatchingSimilarity => "matching.similarity",

@@ -99,7 +99,8 @@ pub(super) struct Scratch {
     /// start in `rows` (one more entry: the end).
     voxel_keys: Vec<u64>,
     offsets: Vec<u32>,
-    /// The point rows of all voxels, voxel after voxel, each in input order.
+    /// The point rows of all voxels, voxel after voxel, each in input order, then a
+    /// voxel's length of padding (the fill reads whole voxel lengths).
     rows: Vec<f32>,
 }
 
@@ -126,15 +127,10 @@ fn set_len<T: Copy + Default>(v: &mut Vec<T>, len: usize, argument: &'static str
     Ok(())
 }
 
-/// How far ahead of the current point the hash slot is prefetched.
-const PREFETCH_DISTANCE: usize = 16;
-
-/// The sequential pass: input order defines voxel ids and member order. Turns each
-/// key of `keys` into the point's place (or [`DROPPED`]), writes the voxels' keys in
-/// order of first point to `voxel_keys` and their member offsets to `offsets`; returns
-/// the number of voxels and how places are packed. Compiled for BMI2 on the x86 paths:
-/// the shifts of a [`PackedMap`] by its run-time field widths then take one instruction
-/// instead of three.
+/// The sequential pass ([`cell_map::assign_loop`]) on `path`, then the voxels' member
+/// offsets in `offsets`; returns the number of voxels and how places are packed.
+/// Compiled for BMI2 on the x86 paths: the shifts of a [`PackedMap`] by its run-time
+/// field widths then take one instruction instead of three.
 fn assign<M: CellMap>(
     path: Path,
     keys: &mut [u64],
@@ -159,30 +155,14 @@ impl<M: CellMap> Kernel for Assign<'_, M> {
     const SITE: Site = Site::VoxelAssign;
 
     #[inline(always)]
-    fn run<S: Isa>(self, _: S) -> Self::Output {
+    fn run<S: Isa>(self, isa: S) -> Self::Output {
         let Assign { keys, mut map, voxel_keys, offsets, max_voxels } = self;
         // Allocated before the map is touched: nothing may fail between its first `add`
         // and `counts`, which leaves a dense map empty for the next call.
         set_len(voxel_keys, max_voxels + 1, "max_voxels")?;
         set_len(offsets, max_voxels + 2, "max_voxels")?;
         let place = map.place();
-        let mut num_voxels = 0usize;
-        for i in 0..keys.len() {
-            if let Some(&ahead) = keys.get(i + PREFETCH_DISTANCE) {
-                if ahead != DROPPED {
-                    map.prefetch(ahead);
-                }
-            }
-            let key = keys[i];
-            if key != DROPPED {
-                let (placed, opened) = map.add(key, num_voxels as u32, num_voxels < max_voxels);
-                keys[i] = placed;
-                // Written whether or not the voxel opened (a select, not a branch): the
-                // next voxel overwrites a key that opened none.
-                voxel_keys[num_voxels] = key;
-                num_voxels += opened as usize;
-            }
-        }
+        let num_voxels = map.assign(isa, keys, voxel_keys, max_voxels);
         voxel_keys.truncate(num_voxels);
         // Counts of voxels 0..num_voxels at offsets[1..], then the sink entry.
         map.counts(voxel_keys, &mut offsets[1..num_voxels + 2]);
@@ -200,11 +180,14 @@ impl<M: CellMap> Kernel for Assign<'_, M> {
 /// Copies each kept point's row to its place in `rows`: voxel after voxel, members in
 /// input order. The points are read in order (streamed, unlike the voxel-order reads of
 /// a list of member indices: 5-10 % faster when other work has flushed the caches).
-fn gather_rows<const F: usize>(s: &mut Scratch, place: Place, points: &[f32], num_features: usize) -> Result<()> {
+///
+/// `rows` gets `pad` more values at its end, so the fill may read a voxel's stride of
+/// values from the start of any voxel's rows.
+fn gather_rows<const F: usize>(s: &mut Scratch, place: Place, points: &[f32], num_features: usize, pad: usize) -> Result<()> {
     let f = width::<F>(num_features);
     let Scratch { keys, offsets, rows, .. } = s;
     let total = *offsets.last().unwrap_or(&0) as usize;
-    set_len(rows, total * f, "points")?;
+    set_len(rows, total * f + pad, "points")?;
     for (&d, row) in keys.iter().zip(points.chunks_exact(f)) {
         if d != DROPPED {
             let (voxel, slot) = place.split(d);
@@ -307,16 +290,17 @@ fn voxelize_with(
             MapKind::Packed => assign(path, keys, PackedMap::new(table, max_voxels, slots), voxel_keys, offsets, max_voxels)?,
             MapKind::Wide => assign(path, keys, WideMap::new(table, max_voxels, slots), voxel_keys, offsets, max_voxels)?,
         };
-        by_width!(gather_rows, num_features, &mut s, place, points, num_features)?;
-        // Parallel fill: every value written once, no separate zeroing pass.
+        // Allocated first: then the rows' padding (one voxel) fits too.
         let mut voxels: Vec<f32> = recycled(m.checked_mul(stride).ok_or_else(too_large)?, "max_points_per_voxel")?;
+        by_width!(gather_rows, num_features, &mut s, place, points, num_features, if m > 0 { stride } else { 0 })?;
+        // Parallel fill: every value written once, no separate zeroing pass.
         let mut coords = vec![0i32; m * 3];
         let s = &s;
         voxels.spare_capacity_mut()[..m * stride]
             .par_chunks_mut(stride * FILL_CHUNK)
             .zip(coords.par_chunks_mut(3 * FILL_CHUNK))
             .enumerate()
-            .for_each(|(c, (dst, cells))| fill_chunk(dst, cells, c * FILL_CHUNK, s, num_features, grid));
+            .for_each(|(c, (dst, cells))| fill_chunk(path, dst, cells, c * FILL_CHUNK, s, num_features, grid));
         // SAFETY: the loop above wrote all m * stride values.
         unsafe { voxels.set_len(m * stride) };
         let num_points = s.offsets.windows(2).map(|w| (w[1] - w[0]) as i32).collect();
@@ -509,17 +493,19 @@ mod tests {
 
     #[test]
     fn every_cell_map_agrees_with_the_reference() {
-        // Grids of 19-bit keys take every map; calls in turn share (and must leave clean)
-        // the dense table.
+        // Grids of 19-bit keys take every map, on every path; calls in turn share (and
+        // must leave clean) the dense table.
         let f = 4;
         let pts = uniform(12_001 * f, -2.5, 2.5, 3);
         for (vs, max_points, max_voxels) in [([0.05, 0.05, 0.1], 3, 5_000), ([0.1, 0.1, 0.2], 2, 100_000), ([0.5, 0.5, 1.0], 40, 7)] {
             let grid = VoxelGrid::new(vs, R).unwrap();
             let want = reference(&pts, f, vs, R, max_points, max_voxels);
-            for map in [MapKind::Dense, MapKind::Packed, MapKind::Wide, MapKind::Dense] {
-                assert!(map.fits(grid.key_bits, max_voxels, max_points));
-                let got = voxelize_with(Path::Generic, Some(map), &pts, f, &grid, max_points, max_voxels).unwrap();
-                assert!(got == want, "{map:?}, voxel {vs:?}");
+            for path in simd::available() {
+                for map in [MapKind::Dense, MapKind::Packed, MapKind::Wide, MapKind::Dense] {
+                    assert!(map.fits(grid.key_bits, max_voxels, max_points));
+                    let got = voxelize_with(path, Some(map), &pts, f, &grid, max_points, max_voxels).unwrap();
+                    assert!(got == want, "{path}, {map:?}, voxel {vs:?}");
+                }
             }
         }
         // Keys of 22 bits and more take a hash table.
