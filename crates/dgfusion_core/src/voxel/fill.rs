@@ -53,7 +53,7 @@ impl Kernel for Assemble<'_> {
 /// `voxel` = `src[..len]`, then zeros, for `src.len() == voxel.len() >= 8`: 8 lanes at a
 /// time, each masked by `lane < len` (the last 8 overlap the ones before), so no branch
 /// depends on `len`. A copy of `len` values (a `memcpy` call of a different length every
-/// voxel) into a zeroed block took a third more of the fill on a LiDAR sweep.
+/// voxel) into a zeroed block made the fill about a tenth slower on a LiDAR sweep.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn put_voxel_avx2(voxel: &mut [f32], src: &[f32], len: usize) {
