@@ -75,7 +75,8 @@ fn read_points(file: &std::ffi::OsStr) -> Vec<f32> {
 fn main() {
     threads::set_num_threads(1).unwrap();
     let mut rng = Lcg(7);
-    // 300,000 points of 5 features over the nuScenes range (a third outside it).
+    // 300,000 points of 5 features over the nuScenes range (a third outside it), drawn
+    // with DGFUSION_POINTS too: the boxes below come next from the same generator.
     let uniform: Vec<f32> =
         (0..300_000).flat_map(|_| [rng.range(-70.0, 70.0), rng.range(-70.0, 70.0), rng.range(-6.0, 4.0), rng.next(), rng.next()]).collect();
     let (points, source) = match std::env::var_os("DGFUSION_POINTS") {

@@ -75,10 +75,14 @@ impl Place {
     }
 }
 
-/// Table slots (a power of two) for `capacity` keys and the shift that maps a hash to a slot.
-fn slots_for(capacity: usize) -> (usize, u32) {
-    let slots = (2 * capacity).next_power_of_two().max(16);
-    (slots, 64 - slots.trailing_zeros())
+/// Table slots (a power of two) for `capacity` keys (load factor <= 1/2).
+fn slots_for(capacity: usize) -> usize {
+    (2 * capacity).next_power_of_two().max(16)
+}
+
+/// The shift of [`home`] onto `homes` (a power of two) slots or buckets.
+fn home_shift(homes: usize) -> u32 {
+    64 - homes.trailing_zeros()
 }
 
 #[inline]
@@ -139,7 +143,7 @@ impl PackedMap<'_> {
 impl<'a> PackedMap<'a> {
     /// A map for up to `capacity` voxels of up to `max_count` members, in `table` (reset here).
     pub(super) fn new(table: &'a mut Vec<u64>, capacity: usize, max_count: usize) -> Self {
-        let (n, _) = slots_for(capacity);
+        let n = slots_for(capacity);
         let (count_bits, ids) = (bits_below(max_count as u64 + 1), id_bits(capacity));
         let place = Place { id_shift: count_bits, id_mask: (1 << ids) - 1, slot_mask: (1 << count_bits) - 1 };
         // Buckets start on cache lines.
@@ -147,7 +151,7 @@ impl<'a> PackedMap<'a> {
         let start = table.as_ptr().align_offset(64).min(BUCKET - 1);
         PackedMap {
             slots: &mut table[start..start + n],
-            shift: 64 - (n / BUCKET).trailing_zeros(),
+            shift: home_shift(n / BUCKET),
             key_shift: count_bits + ids,
             place,
             max_count: max_count as u64,
@@ -285,8 +289,8 @@ pub(super) struct WideMap<'a> {
 impl<'a> WideMap<'a> {
     /// A map for up to `capacity` voxels of up to `max_count` members, in `table` (reset here).
     pub(super) fn new(table: &'a mut Vec<u64>, capacity: usize, max_count: usize) -> Self {
-        let (n, shift) = slots_for(capacity);
-        WideMap { slots: reset(table, 2 * n), shift, max_count: max_count as u64 }
+        let n = slots_for(capacity);
+        WideMap { slots: reset(table, 2 * n), shift: home_shift(n), max_count: max_count as u64 }
     }
 }
 
