@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from dgfusion import ops
-from machine import header, path_of
+from machine import header, path_of, spin_note
 
 DIPM_GOAL_MS = {"avx512": 0.2, "avx2": 0.3, "generic": 0.9}
 SCATTER_GOALS = {"numba loop": 3.0, "torch index_add_": 8.0}
@@ -366,6 +366,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print("\n## Instance ops (ratio = peer time / our time)\n")
     print(header() + "\n")
     print_table(rows)
+    if note := spin_note(counts):
+        print("\n" + note)
     return rows
 
 

@@ -37,7 +37,7 @@ import shapely
 import torch
 
 from dgfusion import ops
-from machine import header, path_of
+from machine import header, path_of, spin_note
 
 RANGE = (-54.0, -54.0, -5.0, 54.0, 54.0, 3.0)
 VOXELS = dict(voxel_size=(0.075, 0.075, 0.2), max_points=10, max_voxels=120_000)
@@ -430,6 +430,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print(format_table(rows))
     for line in goals(rows):
         print(line)
+    if note := spin_note(threads):
+        print(note)
     return rows
 
 

@@ -30,10 +30,32 @@ def cpu_model() -> str:
 
 
 def header() -> str:
-    """One line: CPU, the path the kernels take, what asked for it, and the paths available."""
+    """One line: CPU, the path the kernels take, what asked for it, the paths available, and
+    the OpenMP wait policy torch's threads run with (see :func:`spin_note`)."""
     asked = os.environ.get("DGFUSION_SIMD", "").strip() or "unset: the best one"
     return (f"CPU: {cpu_model()} ({os.cpu_count()} logical CPUs); SIMD path: {ops.simd_path()} "
-            f"(DGFUSION_SIMD {asked}; this CPU runs {', '.join(ops.simd_paths())})")
+            f"(DGFUSION_SIMD {asked}; this CPU runs {', '.join(ops.simd_paths())}); "
+            f"OMP_WAIT_POLICY {omp_wait_policy()}")
+
+
+def omp_wait_policy() -> str:
+    """``OMP_WAIT_POLICY`` as torch's OpenMP runtime read it at start-up, or ``unset``."""
+    return os.environ.get("OMP_WAIT_POLICY", "").strip() or "unset"
+
+
+def spin_note(threads: list[int]) -> str | None:
+    """A line for tables with rows of more than one thread, unless OpenMP threads sleep when idle.
+
+    After a torch peer's call, libgomp's threads keep spinning for a few milliseconds by
+    default, on the cores our next call's threads need: on the 2-core VM a 2-thread IoU call
+    right after a torch convolution took as long as a 1-thread one. Rows measured that way
+    understate what more threads give.
+    """
+    if max(threads, default=1) <= 1 or omp_wait_policy().lower() == "passive":
+        return None
+    return (f"Rows of more than one thread ran with OMP_WAIT_POLICY {omp_wait_policy()}: torch's OpenMP threads "
+            "spin for a few ms after each torch peer's call, on the cores ours need, so those rows understate our "
+            "threads. OMP_WAIT_POLICY=PASSIVE measures them without that.")
 
 
 def path_of(*modules: str) -> str:

@@ -199,13 +199,7 @@ pub trait Kernel {
 /// [`available`] never give).
 #[inline]
 pub fn dispatch<K: Kernel>(path: Path, kernel: K) -> K::Output {
-    let path = if !path.is_available() {
-        Path::Generic
-    } else if path as u8 > K::MAX_PATH as u8 {
-        K::MAX_PATH
-    } else {
-        path
-    };
+    let path = resolved::<K>(path);
     TAKEN[K::SITE as usize].store(path as u8 + 1, Ordering::Relaxed);
     match path {
         #[cfg(target_arch = "x86_64")]
@@ -215,6 +209,19 @@ pub fn dispatch<K: Kernel>(path: Path, kernel: K) -> K::Output {
         // SAFETY: as above.
         Path::Avx2 => unsafe { run_avx2(kernel) },
         _ => kernel.run(Generic),
+    }
+}
+
+/// The path [`dispatch`] runs `K` on when asked for `path` (for callers that shape its
+/// input to the path).
+#[inline]
+pub fn resolved<K: Kernel>(path: Path) -> Path {
+    if !path.is_available() {
+        Path::Generic
+    } else if path as u8 > K::MAX_PATH as u8 {
+        K::MAX_PATH
+    } else {
+        path
     }
 }
 

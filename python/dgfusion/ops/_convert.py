@@ -96,9 +96,12 @@ def like(result: np.ndarray, torch_out: bool, device: torch.device | str = "cpu"
     return result
 
 
+_CPU = torch.device("cpu")  # made once: constructing it took 2 of DIPM's ~15 us in Python
+
+
 def device_of(*values: Any) -> torch.device:
     """The device of the first tensor among ``values`` (CPU when none is a tensor)."""
     for v in values:
         if isinstance(v, torch.Tensor):
             return v.device
-    return torch.device("cpu")
+    return _CPU

@@ -7,8 +7,21 @@ use crate::threads;
 
 /// Logical SIMD width of the dot products: element `d` of a row goes to lane `d % LANES`.
 pub const LANES: usize = 16;
-/// Query rows per register tile.
+/// Query rows per register tile, on the portable and AVX-512 paths.
 const TILE_Q: usize = 4;
+/// Query rows per register tile on AVX2: with [`PASS_R`] reference rows, 12 accumulators
+/// a pass, enough independent multiply-adds to cover their latency (5 cycles, two a cycle
+/// on Zen 2); with 4 rows (8 accumulators) the tile ran at 34 GMAC/s, with 6 at 39. (The
+/// portable path, on SSE2's 16 registers, was 13 % slower with 6.)
+const TILE_Q_AVX2: usize = 6;
+
+/// Query rows per register tile of `path`.
+fn query_tile(path: Path) -> usize {
+    match path {
+        Path::Avx2 => TILE_Q_AVX2,
+        _ => TILE_Q,
+    }
+}
 /// Reference rows per register tile.
 const TILE_R: usize = 4;
 /// Bytes of reference rows per L1 block of [`most_similar`].
@@ -56,13 +69,14 @@ fn most_similar_with(path: Path, features: &[f32], width: usize, queries: &[usiz
         let pad = idx.len().div_ceil(tile) * tile - idx.len();
         idx.iter().map(|&i| &src[i * pw..(i + 1) * pw]).chain(std::iter::repeat_n(&zeros[..], pad)).collect()
     };
-    let (q, r) = (rows_of(queries, TILE_Q), rows_of(refs, TILE_R));
+    let tq = query_tile(simd::resolved::<Scan>(path));
+    let (q, r) = (rows_of(queries, tq), rows_of(refs, TILE_R));
     // Blocks of reference rows that stay in L1 while every query tile of a chunk passes
     // over them: streaming all references from L2 per query tile starved the FMAs.
     let block_tiles = (BLOCK_BYTES / (TILE_R * pw * 4)).max(1);
-    let chunk_rows = TILE_Q * CHUNK_TILES;
+    let chunk_rows = tq * CHUNK_TILES;
     let work = |(chunk, best): (usize, &mut [(usize, f32)])| {
-        let q = &q[chunk * chunk_rows..(chunk * chunk_rows + best.len().div_ceil(TILE_Q) * TILE_Q)];
+        let q = &q[chunk * chunk_rows..(chunk * chunk_rows + best.len().div_ceil(tq) * tq)];
         simd::dispatch(path, Scan { q, r: &r, nr, pw, block_tiles, best });
     };
     if parallel {
@@ -75,7 +89,8 @@ fn most_similar_with(path: Path, features: &[f32], width: usize, queries: &[usiz
 
 /// `best[q] = (t, dot)`, the first `t < nr` maximising the dot product of query row
 /// `q[q]` with reference row `r[t]`, for the query tiles of one chunk (`q` and `r` are
-/// padded to whole tiles with zero rows), in blocks of `block_tiles` reference tiles.
+/// padded to whole tiles with zero rows, of [`query_tile`] and [`TILE_R`] rows), in blocks
+/// of `block_tiles` reference tiles.
 struct Scan<'a> {
     q: &'a [&'a [f32]],
     r: &'a [&'a [f32]],
@@ -92,36 +107,48 @@ impl Kernel for Scan<'_> {
     #[inline(always)]
     fn run<S: Isa>(self, isa: S) {
         let Scan { q, r, nr, pw, block_tiles, best } = self;
-        scan_chunk(isa, q, r, nr, pw, block_tiles, best);
+        match query_tile(S::PATH) {
+            TILE_Q_AVX2 => scan_chunk::<S, TILE_Q_AVX2>(isa, q, r, nr, pw, block_tiles, best),
+            _ => scan_chunk::<S, TILE_Q>(isa, q, r, nr, pw, block_tiles, best),
+        }
     }
 }
 
 /// The tile kernel of a path: explicit FMA registers on the x86 paths (compiled for their
 /// features however the scan around them is inlined), the portable loops elsewhere.
 #[inline(always)]
-fn tile<S: Isa>(isa: S, q: &[&[f32]; TILE_Q], r: &[&[f32]; TILE_R], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
+fn tile<S: Isa, const Q: usize>(isa: S, q: &[&[f32]; Q], r: &[&[f32]; TILE_R], pw: usize, out: &mut [[f32; TILE_R]; Q]) {
     let _ = isa;
     match S::PATH {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: a value of `S` proves the CPU runs its path (see `simd::Isa`).
-        Path::Avx512 => unsafe { tile_avx512(q, r, pw, out) },
+        // The AVX-512 tile has TILE_Q rows (see `query_tile`).
+        Path::Avx512 => unsafe { tile_avx512(q[..].try_into().unwrap(), r, pw, (&mut out[..]).try_into().unwrap()) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above.
         Path::Avx2 => unsafe { tile_avx2(q, r, pw, out) },
-        _ => tile_generic::<S>(q, r, pw, out),
+        _ => tile_generic::<S, Q>(q, r, pw, out),
     }
 }
 
 /// The loop of [`Scan`], with the tile kernel of `S`.
 #[inline(always)]
-fn scan_chunk<S: Isa>(isa: S, q: &[&[f32]], r: &[&[f32]], nr: usize, pw: usize, block_tiles: usize, best: &mut [(usize, f32)]) {
+fn scan_chunk<S: Isa, const Q: usize>(
+    isa: S,
+    q: &[&[f32]],
+    r: &[&[f32]],
+    nr: usize,
+    pw: usize,
+    block_tiles: usize,
+    best: &mut [(usize, f32)],
+) {
     let ref_tiles = nr.div_ceil(TILE_R);
     // `(usize::MAX, -inf)` until a number is seen, so NaN never wins over one.
     best.fill((usize::MAX, f32::NEG_INFINITY));
-    let mut dots = [[0.0f32; TILE_R]; TILE_Q];
+    let mut dots = [[0.0f32; TILE_R]; Q];
     for b0 in (0..ref_tiles).step_by(block_tiles) {
-        for (qs, best) in q.chunks_exact(TILE_Q).zip(best.chunks_mut(TILE_Q)) {
-            let qs: &[&[f32]; TILE_Q] = qs.try_into().unwrap();
+        for (qs, best) in q.chunks_exact(Q).zip(best.chunks_mut(Q)) {
+            let qs: &[&[f32]; Q] = qs.try_into().unwrap();
             for rb in b0..(b0 + block_tiles).min(ref_tiles) {
                 tile(isa, qs, r[rb * TILE_R..(rb + 1) * TILE_R].try_into().unwrap(), pw, &mut dots);
                 for (b, row) in best.iter_mut().zip(&dots) {
@@ -232,28 +259,28 @@ fn reduce4_avx512(x: &[std::arch::x86_64::__m512; 4]) -> [f32; 4] {
 /// Lanes of [`LANES`] a pass of the portable tile covers: one 128-bit register, the
 /// baseline of x86_64 (SSE2) and aarch64 (NEON).
 const GROUP: usize = 4;
-/// Reference rows per pass of the tile kernels: with all `TILE_Q` query rows, the
+/// Reference rows per pass of the tile kernels: with all [`TILE_Q`] query rows, the
 /// accumulators of a pass fill half of the 16 vector registers.
 const PASS_R: usize = 2;
 
-/// Dot products of `TILE_Q` packed query rows with `TILE_R` packed reference rows
+/// Dot products of `Q` packed query rows with `TILE_R` packed reference rows
 /// (`pw` a multiple of [`LANES`]), in passes over [`GROUP`] lanes and [`PASS_R`]
-/// reference rows, so the `TILE_Q * PASS_R` lane accumulators of a pass stay in
+/// reference rows, so the `Q * PASS_R` lane accumulators of a pass stay in
 /// registers (all 16 lanes of the whole tile at once spill on SSE2 and NEON).
 #[inline(always)]
-fn tile_generic<S: Isa>(q: &[&[f32]; TILE_Q], r: &[&[f32]; TILE_R], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
+fn tile_generic<S: Isa, const Q: usize>(q: &[&[f32]; Q], r: &[&[f32]; TILE_R], pw: usize, out: &mut [[f32; TILE_R]; Q]) {
     let steps = pw / LANES;
     // Rows as `steps` lane vectors each, so the loop below indexes without bounds checks.
-    let qs: [&[[f32; LANES]]; TILE_Q] = q.map(|row| &row.as_chunks::<LANES>().0[..steps]);
+    let qs: [&[[f32; LANES]]; Q] = q.map(|row| &row.as_chunks::<LANES>().0[..steps]);
     let rs: [&[[f32; LANES]]; TILE_R] = r.map(|row| &row.as_chunks::<LANES>().0[..steps]);
-    let mut lanes = [[[0.0f32; LANES]; TILE_R]; TILE_Q];
+    let mut lanes = [[[0.0f32; LANES]; TILE_R]; Q];
     for r0 in (0..TILE_R).step_by(PASS_R) {
         for g in (0..LANES).step_by(GROUP) {
-            let mut acc = [[[0.0f32; GROUP]; PASS_R]; TILE_Q];
+            let mut acc = [[[0.0f32; GROUP]; PASS_R]; Q];
             for d in 0..steps {
                 for ri in 0..PASS_R {
                     let b = &rs[r0 + ri][d];
-                    for qi in 0..TILE_Q {
+                    for qi in 0..Q {
                         let a = &qs[qi][d];
                         for l in 0..GROUP {
                             acc[qi][ri][l] = S::mul_add(a[g + l], b[g + l], acc[qi][ri][l]);
@@ -261,14 +288,14 @@ fn tile_generic<S: Isa>(q: &[&[f32]; TILE_Q], r: &[&[f32]; TILE_R], pw: usize, o
                     }
                 }
             }
-            for qi in 0..TILE_Q {
+            for qi in 0..Q {
                 for ri in 0..PASS_R {
                     lanes[qi][r0 + ri][g..g + GROUP].copy_from_slice(&acc[qi][ri]);
                 }
             }
         }
     }
-    for qi in 0..TILE_Q {
+    for qi in 0..Q {
         for ri in 0..TILE_R {
             out[qi][ri] = reduce_lanes(&lanes[qi][ri]);
         }
@@ -279,30 +306,29 @@ fn tile_generic<S: Isa>(q: &[&[f32]; TILE_Q], r: &[&[f32]; TILE_R], pw: usize, o
 /// `ymm` accumulators, [`PASS_R`] reference rows at a time.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn tile_avx2(q: &[&[f32]; TILE_Q], r: &[&[f32]; TILE_R], pw: usize, out: &mut [[f32; TILE_R]; TILE_Q]) {
+unsafe fn tile_avx2<const Q: usize>(q: &[&[f32]; Q], r: &[&[f32]; TILE_R], pw: usize, out: &mut [[f32; TILE_R]; Q]) {
     use std::arch::x86_64::*;
     assert!(q.iter().chain(r).all(|row| row.len() == pw) && pw.is_multiple_of(LANES));
-    let (qp, rp): ([*const f32; TILE_Q], [*const f32; TILE_R]) = (q.map(<[f32]>::as_ptr), r.map(<[f32]>::as_ptr));
+    let (qp, rp): ([*const f32; Q], [*const f32; TILE_R]) = (q.map(<[f32]>::as_ptr), r.map(<[f32]>::as_ptr));
     for r0 in (0..TILE_R).step_by(PASS_R) {
-        // halves[h][qi * PASS_R + ri]: lanes 8h..8h + 8 of query qi with reference r0 + ri.
-        let mut halves = [[_mm256_setzero_ps(); TILE_Q * PASS_R]; 2];
+        // halves[h][qi][ri]: lanes 8h..8h + 8 of query qi with reference r0 + ri.
+        let mut halves = [[[_mm256_setzero_ps(); PASS_R]; Q]; 2];
         for (h, acc) in halves.iter_mut().enumerate() {
             for d in (8 * h..pw).step_by(LANES) {
                 // SAFETY: `d + 7 < pw`, the length of every row asserted above.
                 let rv: [__m256; PASS_R] = std::array::from_fn(|ri| unsafe { _mm256_loadu_ps(rp[r0 + ri].add(d)) });
-                for qi in 0..TILE_Q {
+                for qi in 0..Q {
                     // SAFETY: as above.
                     let qv = unsafe { _mm256_loadu_ps(qp[qi].add(d)) };
                     for ri in 0..PASS_R {
-                        acc[qi * PASS_R + ri] = _mm256_fmadd_ps(qv, rv[ri], acc[qi * PASS_R + ri]);
+                        acc[qi][ri] = _mm256_fmadd_ps(qv, rv[ri], acc[qi][ri]);
                     }
                 }
             }
         }
         for (qi, row) in out.iter_mut().enumerate() {
             for ri in 0..PASS_R {
-                let k = qi * PASS_R + ri;
-                row[r0 + ri] = reduce_avx2(halves[0][k], halves[1][k]);
+                row[r0 + ri] = reduce_avx2(halves[0][qi][ri], halves[1][qi][ri]);
             }
         }
     }
@@ -378,6 +404,30 @@ mod tests {
             // A width that needs no padding takes the rows in place: the same values.
             let got = most_similar_with(path, &wide, 32, &queries, &refs, false);
             check_against_rows(path, &wide, 32, &queries, &refs, &got);
+        }
+    }
+
+    #[test]
+    fn every_tile_height_and_remainder() {
+        // 1-25 queries and 1-9 references: every remainder of the 4- and 6-row query tiles
+        // and of the 4-row reference tiles, one chunk and several (CHUNK_TILES tiles).
+        let (width, n) = (48, 40);
+        let features: Vec<f32> = (0..n * width).map(|i| ((i * 7919 % 211) as f32 - 105.0) / 13.0).collect();
+        for path in simd::available() {
+            assert_eq!(query_tile(path), if path == Path::Avx2 { TILE_Q_AVX2 } else { TILE_Q });
+            for nq in 1..=25 {
+                for nr in 1..=9 {
+                    let queries: Vec<usize> = (0..nq).collect();
+                    let refs: Vec<usize> = (30..30 + nr).collect();
+                    let got = most_similar_with(path, &features, width, &queries, &refs, false);
+                    check_against_rows(path, &features, width, &queries, &refs, &got);
+                }
+            }
+            let queries: Vec<usize> = (0..n).cycle().take(TILE_Q_AVX2 * CHUNK_TILES + 5).collect();
+            let refs: Vec<usize> = (0..7).collect();
+            let got = most_similar_with(path, &features, width, &queries, &refs, false);
+            assert_eq!(got, most_similar_with(path, &features, width, &queries, &refs, true), "{path}");
+            check_against_rows(path, &features, width, &queries, &refs, &got);
         }
     }
 

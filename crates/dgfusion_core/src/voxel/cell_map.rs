@@ -2,7 +2,9 @@
 //! in a reused buffer, and the pass itself.
 
 use super::grid::{bits_below, DROPPED};
-use crate::simd::{Isa, Path};
+use crate::simd::Isa;
+#[cfg(target_arch = "x86_64")]
+use crate::simd::Path;
 
 /// How far ahead of the current point the map is prefetched.
 const PREFETCH_DISTANCE: usize = 16;
