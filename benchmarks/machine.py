@@ -51,9 +51,10 @@ def spin_note(threads: list[int]) -> str | None:
     right after a torch convolution took as long as a 1-thread one. Rows measured that way
     understate what more threads give.
     """
-    if max(threads, default=1) <= 1 or omp_wait_policy().lower() == "passive":
+    policy = omp_wait_policy()
+    if max(threads, default=1) <= 1 or policy.lower() == "passive":
         return None
-    return (f"Rows of more than one thread ran with OMP_WAIT_POLICY {omp_wait_policy()}: torch's OpenMP threads "
+    return (f"Rows of more than one thread ran with OMP_WAIT_POLICY {policy}: torch's OpenMP threads "
             "spin for a few ms after each torch peer's call, on the cores ours need, so those rows understate our "
             "threads. OMP_WAIT_POLICY=PASSIVE measures them without that.")
 

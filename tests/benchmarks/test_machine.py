@@ -18,12 +18,16 @@ def machine():
     return module
 
 
-@pytest.mark.parametrize(("value", "shown"), [(None, "unset"), ("", "unset"), (" PASSIVE ", "PASSIVE"), ("active", "active")])
-def test_header_names_the_wait_policy(machine, monkeypatch, value, shown):
+def _set_policy(monkeypatch, value: str | None) -> None:
     if value is None:
         monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
     else:
         monkeypatch.setenv("OMP_WAIT_POLICY", value)
+
+
+@pytest.mark.parametrize(("value", "shown"), [(None, "unset"), ("", "unset"), (" PASSIVE ", "PASSIVE"), ("active", "active")])
+def test_header_names_the_wait_policy(machine, monkeypatch, value, shown):
+    _set_policy(monkeypatch, value)
     assert machine.header().endswith(f"OMP_WAIT_POLICY {shown}")
 
 
@@ -33,10 +37,7 @@ def test_header_names_the_wait_policy(machine, monkeypatch, value, shown):
      (None, [], False)],
 )
 def test_spin_note_only_for_threaded_rows_with_spinning_openmp(machine, monkeypatch, value, threads, noted):
-    if value is None:
-        monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
-    else:
-        monkeypatch.setenv("OMP_WAIT_POLICY", value)
+    _set_policy(monkeypatch, value)
     note = machine.spin_note(threads)
     assert (note is not None) == noted
     if noted:

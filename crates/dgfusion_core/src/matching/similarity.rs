@@ -14,14 +14,6 @@ const TILE_Q: usize = 4;
 /// on Zen 2); with 4 rows (8 accumulators) the tile ran at 34 GMAC/s, with 6 at 39. (The
 /// portable path, on SSE2's 16 registers, was 13 % slower with 6.)
 const TILE_Q_AVX2: usize = 6;
-
-/// Query rows per register tile of `path`.
-fn query_tile(path: Path) -> usize {
-    match path {
-        Path::Avx2 => TILE_Q_AVX2,
-        _ => TILE_Q,
-    }
-}
 /// Reference rows per register tile.
 const TILE_R: usize = 4;
 /// Bytes of reference rows per L1 block of [`most_similar`].
@@ -30,6 +22,14 @@ const BLOCK_BYTES: usize = 24 << 10;
 const CHUNK_TILES: usize = 32;
 /// Above this many multiply-adds the queries are split across threads.
 const PARALLEL_WORK: usize = 1 << 22;
+
+/// Query rows per register tile of `path`.
+fn query_tile(path: Path) -> usize {
+    match path {
+        Path::Avx2 => TILE_Q_AVX2,
+        _ => TILE_Q,
+    }
+}
 
 /// `(t, dot)` per query: the first `t` maximising `<features[queries[q]], features[refs[t]]>`.
 ///
