@@ -13,12 +13,18 @@ const PREFETCH_DISTANCE: usize = 16;
 /// The count lives in the key's slot, so counting a point touches only the cache line
 /// the lookup fetched.
 pub(super) trait Probe {
-    /// Prefetches the slots where `key` starts probing.
+    /// Prefetches the slots where `key` starts probing (any `u64`: a hint, never a fault).
     fn prefetch(&self, key: u64);
     /// Counts a point of `key`. An absent key opens voxel `next` when `open`. Returns
     /// the point's place (voxel and member slot, see [`CellMap::place`]), or [`DROPPED`]
     /// when the key is absent and not opened or its voxel is full; and whether a voxel opened.
     fn add(&mut self, key: u64, next: u32, open: bool) -> (u64, bool);
+    /// [`Probe::add`] with `open`: the pass before `max_voxels` is reached, where maps
+    /// drop the selects that a full map needs.
+    #[inline(always)]
+    fn add_open(&mut self, key: u64, next: u32) -> (u64, bool) {
+        self.add(key, next, true)
+    }
 }
 
 /// A [`Probe`] built in a reused table, with the pass over it and its counts.
@@ -40,23 +46,34 @@ pub(super) trait CellMap: Probe + Sized {
 /// of `keys` into the point's place (or [`DROPPED`]) and writes the voxels' keys in order
 /// of first point to `voxel_keys` (at least `max_voxels + 1` long); returns the number of
 /// voxels.
+///
+/// Until `max_voxels` voxels exist every new cell opens one ([`Probe::add_open`]); after
+/// that, points only join voxels that exist.
 #[inline(always)]
 pub(super) fn assign_loop<M: Probe>(map: &mut M, keys: &mut [u64], voxel_keys: &mut [u64], max_voxels: usize) -> usize {
-    let mut num_voxels = 0usize;
-    for i in 0..keys.len() {
-        if let Some(&ahead) = keys.get(i + PREFETCH_DISTANCE) {
-            if ahead != DROPPED {
-                map.prefetch(ahead);
-            }
+    let voxel_keys = &mut voxel_keys[..max_voxels + 1];
+    let (n, mut i, mut num_voxels) = (keys.len(), 0, 0);
+    // The map slots of the key `PREFETCH_DISTANCE` ahead are fetched: a dropped key
+    // prefetches some slot too, which is harmless and cheaper than testing for it.
+    let ahead = n.saturating_sub(PREFETCH_DISTANCE);
+    while i < n && num_voxels < max_voxels {
+        if i < ahead {
+            map.prefetch(keys[i + PREFETCH_DISTANCE]);
         }
         let key = keys[i];
         if key != DROPPED {
-            let (placed, opened) = map.add(key, num_voxels as u32, num_voxels < max_voxels);
+            let (placed, opened) = map.add_open(key, num_voxels as u32);
             keys[i] = placed;
-            // Written whether or not the voxel opened (a select, not a branch): the
+            // Written whether or not the voxel opened (a store, not a branch): the
             // next voxel overwrites a key that opened none.
             voxel_keys[num_voxels] = key;
             num_voxels += opened as usize;
+        }
+        i += 1;
+    }
+    for key in &mut keys[i..] {
+        if *key != DROPPED {
+            *key = map.add(*key, num_voxels as u32, false).0;
         }
     }
     num_voxels
@@ -200,6 +217,19 @@ impl<'a> PackedMap<'a> {
         }
     }
 
+    /// [`PackedMap::count_at`] when voxels may open: a new cell's count is 0, below any
+    /// `max_count`, so the point is kept whenever its voxel is not full.
+    #[inline(always)]
+    fn count_open(&mut self, i: usize, key: u64, next: u32) -> (u64, bool) {
+        let old = self.slots[i];
+        let new = old == EMPTY;
+        let fresh = key << self.key_shift | (next as u64) << self.place.id_shift;
+        let s = (fresh & ones(new)) | (old & !ones(new));
+        let kept = (s & self.place.slot_mask) < self.max_count;
+        self.slots[i] = s + kept as u64;
+        (s | ones(!kept), new)
+    }
+
     /// Counts a point of `key` in slot `i` (its [`PackedMap::find`]), as [`CellMap::add`].
     /// Masks, not `if` selects, which the compiler turns into branches here.
     #[inline(always)]
@@ -230,6 +260,11 @@ impl Probe for PackedMap<'_> {
     #[inline(always)]
     fn add(&mut self, key: u64, next: u32, open: bool) -> (u64, bool) {
         self.count_at(self.find(key), key, next, open)
+    }
+
+    #[inline(always)]
+    fn add_open(&mut self, key: u64, next: u32) -> (u64, bool) {
+        self.count_open(self.find(key), key, next)
     }
 }
 
@@ -275,6 +310,12 @@ fn assign_avx2(map: &mut PackedMap<'_>, keys: &mut [u64], voxel_keys: &mut [u64]
             // SAFETY: an `Avx2Probe` exists only inside `assign_avx2`, which needs AVX2.
             let i = unsafe { self.0.find_avx2(key) };
             self.0.count_at(i, key, next, open)
+        }
+        #[inline(always)]
+        fn add_open(&mut self, key: u64, next: u32) -> (u64, bool) {
+            // SAFETY: as in `add`.
+            let i = unsafe { self.0.find_avx2(key) };
+            self.0.count_open(i, key, next)
         }
     }
     assign_loop(&mut Avx2Probe(map), keys, voxel_keys, max_voxels)
@@ -386,6 +427,16 @@ impl Probe for DenseMap<'_> {
         let kept = (!new | open) & ((s as u64 & self.place.slot_mask) < self.max_count as u64);
         *slot = if new & !open { DENSE_EMPTY } else { s + kept as u32 };
         (if kept { s as u64 } else { DROPPED }, new & open)
+    }
+
+    #[inline(always)]
+    fn add_open(&mut self, key: u64, next: u32) -> (u64, bool) {
+        let slot = &mut self.slots[key as usize];
+        let new = *slot == DENSE_EMPTY;
+        let s = if new { next << self.place.id_shift } else { *slot };
+        let kept = (s as u64 & self.place.slot_mask) < self.max_count as u64;
+        *slot = s + kept as u32;
+        (if kept { s as u64 } else { DROPPED }, new)
     }
 }
 
