@@ -19,8 +19,8 @@ use dgfusion_core::grouping::{GroupTable, Strategy};
 use dgfusion_core::matching::{match_instances_on, Instances};
 use dgfusion_core::peaks::top_peaks_on;
 use dgfusion_core::simd::{self, Path};
-use dgfusion_core::voxel::{dynamic_voxelize_on, voxelize_on, VoxelGrid};
-use dgfusion_core::{iou, nms, threads};
+use dgfusion_core::voxel::{dynamic_voxelize_on, voxelize_on, VoxelGrid, Voxels};
+use dgfusion_core::{buffers, iou, nms, threads};
 
 /// Deterministic uniform floats in `[0, 1)` (a 64-bit LCG).
 struct Lcg(u64);
@@ -61,6 +61,13 @@ fn boxes(rng: &mut Lcg, n: usize, extent: f32) -> Vec<Box3d> {
             yaw: rng.range(-std::f32::consts::PI, std::f32::consts::PI),
         })
         .collect()
+}
+
+/// Hands the voxel buffer back as the Python bindings do when numpy frees it: dropped
+/// instead, glibc may unmap and fault in its 19-24 MB on every call (0.5 ms more a call on
+/// the development VM), which is not what a caller of the library sees.
+fn recycle_voxels(v: dgfusion_core::Result<Voxels>) {
+    buffers::recycle(black_box(v).expect("voxelize").voxels);
 }
 
 /// Rows of 5 little-endian `f32` from `file` (a panic naming the variable when it has none).
@@ -124,8 +131,8 @@ fn main() {
     println!("|---|{}---|", "---|".repeat(paths.len()));
     type Run<'a> = Box<dyn Fn(Path) + 'a>;
     let rows: Vec<(&str, usize, Run)> = vec![
-        ("voxelize 0.075 x 0.075 x 0.2, P=10", 15, Box::new(|p| drop(black_box(voxelize_on(p, &points, 5, &voxels, 10, 120_000))))),
-        ("voxelize pillars 0.2 x 0.2 x 8, P=32", 15, Box::new(|p| drop(black_box(voxelize_on(p, &points, 5, &pillars, 32, 30_000))))),
+        ("voxelize 0.075 x 0.075 x 0.2, P=10", 15, Box::new(|p| recycle_voxels(voxelize_on(p, &points, 5, &voxels, 10, 120_000)))),
+        ("voxelize pillars 0.2 x 0.2 x 8, P=32", 15, Box::new(|p| recycle_voxels(voxelize_on(p, &points, 5, &pillars, 32, 30_000)))),
         ("dynamic_voxelize 0.075 x 0.075 x 0.2", 15, Box::new(|p| drop(black_box(dynamic_voxelize_on(p, &points, 5, &voxels))))),
         ("DIPM 200 x 200 x 256", 200, Box::new(|p| drop(black_box(match_instances_on(p, &l, &c, 0.7, &groups))))),
         (
