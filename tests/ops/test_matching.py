@@ -256,7 +256,8 @@ def test_torch_in_torch_out_numpy_in_numpy_out():
 
 
 def test_thread_count_invariance():
-    """Large enough for the parallel IoU rows and the parallel dot-product tiles."""
+    """Large enough for the parallel IoU rows, the parallel dot-product tiles and the two
+    stage-2 scans run at once."""
     rng = np.random.default_rng(5)
     scene = random_scene(rng, 600, 600, width=64, extent=60.0)
     lf = rng.normal(size=(600, 64)).astype(np.float32)
@@ -270,8 +271,10 @@ def test_thread_count_invariance():
         three = ops.match_instances(*scene, iou_threshold=0.3, grouping="none")
     finally:
         ops.set_num_threads(before)
-    # The kernels split work above 2**18 box pairs and 2**22 multiply-adds.
+    # The kernels split work above 2**18 box pairs and 2**22 multiply-adds; the scans run
+    # at once when each needs 2**20 (with grouping "none" every unmatched instance has a row).
     assert len(one.c_hip) * len(one.eip) * 64 >= 1 << 22
+    assert min(len(one.c_hip), len(one.l_hip)) * len(one.eip) * 64 >= 1 << 20
     for name in ("eip", "eip_iou", "c_hip", "c_hip_similarity", "l_hip", "l_hip_similarity"):
         a, b = getattr(one, name), getattr(three, name)
         assert a.tobytes() == b.tobytes(), name

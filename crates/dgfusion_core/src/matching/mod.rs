@@ -35,6 +35,7 @@ pub use sweep::best_camera;
 use crate::error::{Error, Result};
 use crate::grouping::GroupTable;
 use crate::simd::{self, Path};
+use crate::threads;
 
 /// DIPM output. Index pairs are `[usize; 2]` rows in the order documented per field.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -85,22 +86,28 @@ pub fn match_instances_on(path: Path, lidar: &Instances, camera: &Instances, iou
     let eip_lidar: Vec<usize> = easy.iter().map(|p| p.0).collect();
     let eip_camera: Vec<usize> = easy.iter().map(|p| p.1).collect();
 
-    // C-HIP: unmatched camera instances against the EIP camera instances.
+    // C-HIP: unmatched camera instances against the EIP camera instances; L-HIP:
+    // unmatched LiDAR instances against the EIP LiDAR instances. The two scans are
+    // independent: with more than one thread they run at once.
     let camera_unmatched = unmatched(camera.len(), &eip_camera);
-    for (k, (t, sim)) in
-        camera_unmatched.iter().zip(similarity::most_similar_on(path, camera.features, camera.width, &camera_unmatched, &eip_camera))
-    {
+    let lidar_unmatched = unmatched(lidar.len(), &eip_lidar);
+    let camera_scan = || similarity::most_similar_on(path, camera.features, camera.width, &camera_unmatched, &eip_camera);
+    let lidar_scan = || similarity::most_similar_on(path, lidar.features, lidar.width, &lidar_unmatched, &eip_lidar);
+    let work = |unmatched: &[usize], width: usize| unmatched.len() * easy.len() * width;
+    let (camera_best, lidar_best) =
+        if threads::get_num_threads() > 1 && work(&camera_unmatched, camera.width).min(work(&lidar_unmatched, lidar.width)) >= JOIN_WORK {
+            threads::install(|| rayon::join(camera_scan, lidar_scan))
+        } else {
+            (camera_scan(), lidar_scan())
+        };
+    for (k, (t, sim)) in camera_unmatched.iter().zip(camera_best) {
         let l = eip_lidar[t];
         if camera_groups[*k] == lidar_groups[l] {
             out.c_hip.push([*k, l]);
             out.c_hip_similarity.push(sim);
         }
     }
-    // L-HIP: unmatched LiDAR instances against the EIP LiDAR instances.
-    let lidar_unmatched = unmatched(lidar.len(), &eip_lidar);
-    for (i, (t, sim)) in
-        lidar_unmatched.iter().zip(similarity::most_similar_on(path, lidar.features, lidar.width, &lidar_unmatched, &eip_lidar))
-    {
+    for (i, (t, sim)) in lidar_unmatched.iter().zip(lidar_best) {
         let c = eip_camera[t];
         if lidar_groups[*i] == camera_groups[c] {
             out.l_hip.push([*i, c]);
@@ -109,6 +116,10 @@ pub fn match_instances_on(path: Path, lidar: &Instances, camera: &Instances, iou
     }
     Ok(out)
 }
+
+/// Multiply-adds each of the two stage-2 scans needs before they run on two threads at
+/// once (about 30 µs each on one core; waking a second thread costs a few µs).
+const JOIN_WORK: usize = 1 << 20;
 
 /// Stage 1 before the group filter, from each LiDAR row's first argmax `(j, IoU)`.
 ///
