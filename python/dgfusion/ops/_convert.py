@@ -17,7 +17,8 @@ import torch
 
 def is_torch(*values: Any) -> bool:
     """True when any input is a torch tensor (outputs are then tensors too)."""
-    return any(isinstance(v, torch.Tensor) for v in values)
+    # numpy arrays skip the isinstance check against torch's metaclass (~0.3 us each).
+    return any(type(v) is not np.ndarray and isinstance(v, torch.Tensor) for v in values)
 
 
 def as_array(
@@ -82,6 +83,8 @@ def as_count(value: Any, name: str, minimum: int, optional: bool = False) -> int
 
 def as_real(value: Any, name: str) -> float:
     """A number that is not NaN, as a float (infinities pass)."""
+    if type(value) is float and value == value:
+        return value  # the common case, without the ABC check of numbers.Real
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name}: expected a number, got {type(value).__name__}")
     if math.isnan(value):
@@ -102,6 +105,6 @@ _CPU = torch.device("cpu")  # made once: constructing it took 2 of DIPM's ~15 us
 def device_of(*values: Any) -> torch.device:
     """The device of the first tensor among ``values`` (CPU when none is a tensor)."""
     for v in values:
-        if isinstance(v, torch.Tensor):
+        if type(v) is not np.ndarray and isinstance(v, torch.Tensor):
             return v.device
     return _CPU
