@@ -183,6 +183,34 @@ mod tests {
     use super::*;
 
     #[test]
+    fn cell_keys_of_every_path_are_the_scalar_keys() {
+        // Coordinates on and around the range's edges and non-finite ones, in rows of 3-7
+        // columns and counts that leave partial blocks and several parallel chunks.
+        let grid = VoxelGrid::new([0.1, 0.2, 0.5], [-3.0, -2.0, -1.0, 3.0, 2.0, 1.0]).unwrap();
+        #[rustfmt::skip]
+        let special =
+            [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0, 0.0, -3.0, 3.0, 2.9999998, -3.0000002, 1e30, -1e30, 1.0, -1.0, 0.05, 2.0, -2.0];
+        let mut state = 7u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state >> 33
+        };
+        for f in [3, 4, 5, 7] {
+            for n in [0, 1, 7, 8, 9, 16, 17, 37, 100, 4100] {
+                let points: Vec<f32> = (0..n * f)
+                    .map(|_| if next() % 3 == 0 { special[next() as usize % special.len()] } else { (next() % 8000) as f32 / 1000.0 - 4.0 })
+                    .collect();
+                let want: Vec<u64> = points.chunks_exact(f).map(|row| grid.key(row)).collect();
+                for path in simd::available() {
+                    let mut keys = vec![0u64; n];
+                    cell_keys(path, &mut keys, &points, f, &grid);
+                    assert_eq!(keys, want, "{path}, {f} columns, {n} rows");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn grid_limits() {
         // 2^21 + 1 cells per axis need 22 key bits each: 66 > 63.
         let n = (1u32 << 21) as f32 + 1.0;
