@@ -80,11 +80,15 @@ pub fn set_num_threads(n: usize) -> Result<()> {
     Ok(())
 }
 
-/// The number of threads the kernels use.
+/// The number of threads the kernels use: the size set, else the size of this process's
+/// pool, else (no kernel has run yet) the default. The pool's size is read rather than the
+/// default recomputed: that reads the environment and the cgroup's CPU quota, 17 µs a call.
 pub fn get_num_threads() -> usize {
     let s = state();
     if s.threads > 0 {
         s.threads
+    } else if let Some(pool) = s.pool.as_ref().filter(|_| s.pid == std::process::id()) {
+        pool.current_num_threads()
     } else {
         default_threads()
     }
