@@ -14,7 +14,7 @@
 //! except in the rare case another thread was inside `set_num_threads` or a
 //! pool build at that instant.)
 
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 
 use rayon::ThreadPool;
 
@@ -51,7 +51,14 @@ fn default_threads() -> usize {
         .and_then(|v| v.trim().parse::<u128>().ok())
         .filter(|&n| n > 0)
         .map(|n| n.min(MAX_THREADS as u128) as usize)
-        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+        .unwrap_or_else(cpus)
+}
+
+/// The CPUs this process may use, read once: `available_parallelism` reads the cgroup's
+/// CPU quota from files, 17 µs a call.
+fn cpus() -> usize {
+    static CPUS: OnceLock<usize> = OnceLock::new();
+    *CPUS.get_or_init(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
 }
 
 /// Forgets a pool built by another (parent) process: its threads are gone, so
@@ -81,8 +88,7 @@ pub fn set_num_threads(n: usize) -> Result<()> {
 }
 
 /// The number of threads the kernels use: the size set, else the size of this process's
-/// pool, else (no kernel has run yet) the default. The pool's size is read rather than the
-/// default recomputed: that reads the environment and the cgroup's CPU quota, 17 µs a call.
+/// pool, else (no kernel has run yet) the default.
 pub fn get_num_threads() -> usize {
     let s = state();
     if s.threads > 0 {
