@@ -19,12 +19,6 @@ pub(super) trait Probe {
     /// the point's place (voxel and member slot, see [`CellMap::place`]), or [`DROPPED`]
     /// when the key is absent and not opened or its voxel is full; and whether a voxel opened.
     fn add(&mut self, key: u64, next: u32, open: bool) -> (u64, bool);
-    /// [`Probe::add`] with `open`: the pass before `max_voxels` is reached, where maps
-    /// drop the selects that a full map needs.
-    #[inline(always)]
-    fn add_open(&mut self, key: u64, next: u32) -> (u64, bool) {
-        self.add(key, next, true)
-    }
 }
 
 /// A [`Probe`] built in a reused table, with the pass over it and its counts.
@@ -47,8 +41,9 @@ pub(super) trait CellMap: Probe + Sized {
 /// of first point to `voxel_keys` (at least `max_voxels + 1` long); returns the number of
 /// voxels.
 ///
-/// Until `max_voxels` voxels exist every new cell opens one ([`Probe::add_open`]); after
-/// that, points only join voxels that exist.
+/// Until `max_voxels` voxels exist every new cell opens one; after that, points only join
+/// voxels that exist. The two phases pass `open` as a constant, so the inlined
+/// [`Probe::add`] loses the selects of the other phase.
 #[inline(always)]
 pub(super) fn assign_loop<M: Probe>(map: &mut M, keys: &mut [u64], voxel_keys: &mut [u64], max_voxels: usize) -> usize {
     let voxel_keys = &mut voxel_keys[..max_voxels + 1];
@@ -62,7 +57,7 @@ pub(super) fn assign_loop<M: Probe>(map: &mut M, keys: &mut [u64], voxel_keys: &
         }
         let key = keys[i];
         if key != DROPPED {
-            let (placed, opened) = map.add_open(key, num_voxels as u32);
+            let (placed, opened) = map.add(key, num_voxels as u32, true);
             keys[i] = placed;
             // Written whether or not the voxel opened (a store, not a branch): the
             // next voxel overwrites a key that opened none.
@@ -217,19 +212,6 @@ impl<'a> PackedMap<'a> {
         }
     }
 
-    /// [`PackedMap::count_at`] when voxels may open: a new cell's count is 0, below any
-    /// `max_count`, so the point is kept whenever its voxel is not full.
-    #[inline(always)]
-    fn count_open(&mut self, i: usize, key: u64, next: u32) -> (u64, bool) {
-        let old = self.slots[i];
-        let new = old == EMPTY;
-        let fresh = key << self.key_shift | (next as u64) << self.place.id_shift;
-        let s = (fresh & ones(new)) | (old & !ones(new));
-        let kept = (s & self.place.slot_mask) < self.max_count;
-        self.slots[i] = s + kept as u64;
-        (s | ones(!kept), new)
-    }
-
     /// Counts a point of `key` in slot `i` (its [`PackedMap::find`]), as [`CellMap::add`].
     /// Masks, not `if` selects, which the compiler turns into branches here.
     #[inline(always)]
@@ -260,11 +242,6 @@ impl Probe for PackedMap<'_> {
     #[inline(always)]
     fn add(&mut self, key: u64, next: u32, open: bool) -> (u64, bool) {
         self.count_at(self.find(key), key, next, open)
-    }
-
-    #[inline(always)]
-    fn add_open(&mut self, key: u64, next: u32) -> (u64, bool) {
-        self.count_open(self.find(key), key, next)
     }
 }
 
@@ -310,12 +287,6 @@ fn assign_avx2(map: &mut PackedMap<'_>, keys: &mut [u64], voxel_keys: &mut [u64]
             // SAFETY: an `Avx2Probe` exists only inside `assign_avx2`, which needs AVX2.
             let i = unsafe { self.0.find_avx2(key) };
             self.0.count_at(i, key, next, open)
-        }
-        #[inline(always)]
-        fn add_open(&mut self, key: u64, next: u32) -> (u64, bool) {
-            // SAFETY: as in `add`.
-            let i = unsafe { self.0.find_avx2(key) };
-            self.0.count_open(i, key, next)
         }
     }
     assign_loop(&mut Avx2Probe(map), keys, voxel_keys, max_voxels)
@@ -427,16 +398,6 @@ impl Probe for DenseMap<'_> {
         let kept = (!new | open) & ((s as u64 & self.place.slot_mask) < self.max_count as u64);
         *slot = if new & !open { DENSE_EMPTY } else { s + kept as u32 };
         (if kept { s as u64 } else { DROPPED }, new & open)
-    }
-
-    #[inline(always)]
-    fn add_open(&mut self, key: u64, next: u32) -> (u64, bool) {
-        let slot = &mut self.slots[key as usize];
-        let new = *slot == DENSE_EMPTY;
-        let s = if new { next << self.place.id_shift } else { *slot };
-        let kept = (s as u64 & self.place.slot_mask) < self.max_count as u64;
-        *slot = s + kept as u32;
-        (if kept { s as u64 } else { DROPPED }, new)
     }
 }
 
